@@ -1,0 +1,74 @@
+"""The game interface: players, owned state entries, dynamics, losses, bounds, horizon."""
+
+import abc
+
+import equinox as eqx
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+
+class AbstractGame(eqx.Module):
+    """An N-player general-sum differential game on a finite horizon.
+
+    Each player `i` has one scalar control `u_i` in the box
+    `[control_lower[i], control_upper[i]]`, a running loss `l_i(x, u_i)` and a terminal
+    loss `g_i(x)`; the joint state `x` evolves by `x' = f(x, u)`. Player `i` minimises
+    `V_i = int_{t0}^{T} l_i dt + g_i(x(T))`.
+
+    Subclasses are final and provide the abstract attributes and methods below. Everything
+    else the solver needs (Hamiltonians, co-state dynamics, terminal co-states, the control
+    law) is derived from them by autodiff in `nash_jax._pmp`.
+
+    Conventions:
+    - `running_loss(x, u)` returns all players' losses `(P,)`; entry `i` may depend on `u`
+      only through `u[i]`.
+    - `control_law` is `"quadratic"` when each `H_i` is concave quadratic in `u_i` and does
+      not couple `u_i` to `u_{-i}` (control-affine dynamics, loss quadratic in `u_i`): the
+      box-constrained maximiser is then exact in closed form. Otherwise `"projected"`: a
+      fixed number of projected Newton iterations on each player's Hamiltonian.
+    """
+
+    n_players: eqx.AbstractVar[int]
+    state_dim: eqx.AbstractVar[int]
+    player_states: eqx.AbstractVar[tuple[tuple[int, ...], ...]]
+    horizon: eqx.AbstractVar[Float[Array, ""]]
+    control_lower: eqx.AbstractVar[Float[Array, " players"]]
+    control_upper: eqx.AbstractVar[Float[Array, " players"]]
+    control_law: eqx.AbstractClassVar[str]
+
+    @abc.abstractmethod
+    def dynamics(
+        self, x: Float[Array, " state"], u: Float[Array, " players"]
+    ) -> Float[Array, " state"]:
+        """The joint dynamics `f(x, u)`."""
+
+    @abc.abstractmethod
+    def running_loss(
+        self, x: Float[Array, " state"], u: Float[Array, " players"]
+    ) -> Float[Array, " players"]:
+        """The running losses `l_i(x, u_i)` of all players."""
+
+    @abc.abstractmethod
+    def terminal_loss(self, x: Float[Array, " state"]) -> Float[Array, " players"]:
+        """The terminal losses `g_i(x)` of all players."""
+
+    def guess_controls(self) -> Float[Array, "guesses players"]:
+        """Constant controls from which the solver starts its multi-start search.
+
+        The default is every player at the centre of its box, each player alone at either
+        bound, and all players at either bound. Games override it with families that cover
+        their equilibrium types.
+        """
+        lo, hi = self.control_lower, self.control_upper
+        mid = 0.5 * (lo + hi)
+        rows = [mid, lo, hi]
+        for i in range(self.n_players):
+            rows.append(mid.at[i].set(hi[i]))
+            rows.append(mid.at[i].set(lo[i]))
+        return jnp.stack(rows)
+
+    def initial_state_box(
+        self,
+    ) -> tuple[Float[Array, " state"], Float[Array, " state"]] | None:
+        """The box of initial states the game is studied on, or `None` if unbounded."""
+        return None

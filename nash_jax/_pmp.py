@@ -1,0 +1,116 @@
+"""Pontryagin's conditions of an `AbstractGame`, derived by autodiff.
+
+Sign convention (the paper's): `H_i = lambda_i^T f(x, u) - l_i(x, u_i)`, each player's
+control maximises its Hamiltonian, `lambda_i' = -grad_x H_i` and
+`lambda_i(T) = -grad_x g_i(x(T))`. `lambda_i` is player `i`'s co-state on the joint state,
+so the co-states of all players form a `(P, n)` array.
+"""
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from ._game import AbstractGame
+
+_PROJECTED_NEWTON_ITERATIONS = 8
+
+
+def hamiltonians(
+    game: AbstractGame,
+    x: Float[Array, " state"],
+    costates: Float[Array, "players state"],
+    u: Float[Array, " players"],
+) -> Float[Array, " players"]:
+    """Every player's Hamiltonian `H_i = lambda_i^T f(x, u) - l_i(x, u_i)`.
+
+    **Arguments:**
+    - `game`: the game.
+    - `x`: joint state `(n,)`.
+    - `costates`: co-states `(P, n)`, row `i` is player `i`'s.
+    - `u`: controls `(P,)`.
+
+    **Returns:** `(P,)` Hamiltonians.
+    """
+    return costates @ game.dynamics(x, u) - game.running_loss(x, u)
+
+
+def _own_hamiltonian_derivatives(game, x, costates, u):
+    """First and second derivatives of `H_i` in `u_i`, for every `i`, at `u`."""
+
+    def h_i(i, ui):
+        return hamiltonians(game, x, costates, u.at[i].set(ui))[i]
+
+    def d1_d2(i):
+        grad = jax.grad(h_i, argnums=1)
+        g, h = jax.jvp(lambda s: grad(i, s), (u[i],), (jnp.ones_like(u[i]),))
+        return g, h
+
+    pairs = [d1_d2(i) for i in range(game.n_players)]
+    return jnp.stack([p[0] for p in pairs]), jnp.stack([p[1] for p in pairs])
+
+
+def equilibrium_controls(
+    game: AbstractGame,
+    x: Float[Array, " state"],
+    costates: Float[Array, "players state"],
+) -> Float[Array, " players"]:
+    """The control law `u_i = argmax_{u_i in [lo_i, hi_i]} H_i(x, lambda_i, u)`.
+
+    For `game.control_law == "quadratic"` one Newton step from the box centre is the exact
+    unconstrained maximiser; clipping it to the box is the exact constrained one. For
+    `"projected"`, simultaneous projected Newton iterations (a fixed count, so the law is
+    differentiable and `vmap`-able).
+
+    **Arguments:**
+    - `game`: the game.
+    - `x`: joint state `(n,)`.
+    - `costates`: co-states `(P, n)`.
+
+    **Returns:** `(P,)` controls inside the box.
+    """
+    lo, hi = game.control_lower, game.control_upper
+    u = 0.5 * (lo + hi)
+    iterations = 1 if game.control_law == "quadratic" else _PROJECTED_NEWTON_ITERATIONS
+    for _ in range(iterations):
+        g, h = _own_hamiltonian_derivatives(game, x, costates, u)
+        # A maximiser needs h < 0; where the Hamiltonian is not concave, step to the bound
+        # the gradient points at.
+        step = jnp.where(h < 0, -g / jnp.where(h < 0, h, -1.0), jnp.sign(g) * (hi - lo))
+        u = jnp.clip(u + step, lo, hi)
+    return u
+
+
+def costate_dynamics(
+    game: AbstractGame,
+    x: Float[Array, " state"],
+    costates: Float[Array, "players state"],
+    u: Float[Array, " players"],
+) -> Float[Array, "players state"]:
+    """`lambda_i' = -grad_x H_i(x, lambda_i, u)` at fixed controls `u`.
+
+    **Returns:** `(P, n)`.
+    """
+    return -jax.jacfwd(hamiltonians, argnums=1)(game, x, costates, u)
+
+
+def terminal_costates(
+    game: AbstractGame, x: Float[Array, " state"]
+) -> Float[Array, "players state"]:
+    """`lambda_i(T) = -grad_x g_i(x(T))`.
+
+    **Returns:** `(P, n)`.
+    """
+    return -jax.jacfwd(game.terminal_loss)(x)
+
+
+def pmp_vector_field(
+    game: AbstractGame,
+    x: Float[Array, " state"],
+    costates: Float[Array, "players state"],
+) -> tuple[Float[Array, " state"], Float[Array, "players state"]]:
+    """The right-hand side of the Pontryagin BVP with the control law substituted.
+
+    **Returns:** `(x', lambda')`.
+    """
+    u = equilibrium_controls(game, x, costates)
+    return game.dynamics(x, u), costate_dynamics(game, x, costates, u)

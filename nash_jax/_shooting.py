@@ -1,0 +1,174 @@
+"""Multiple shooting for the Pontryagin BVP: residual, block Jacobians, condensed Newton."""
+
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import optimistix as optx
+from jaxtyping import Array, Float, Scalar
+
+from ._game import AbstractGame
+from ._integrate import pack, segment_flow, unpack
+from ._pmp import terminal_costates
+
+
+class ShootingUnknowns(eqx.Module):
+    """The unknowns of the shooting system.
+
+    - `costates0`: the co-states at `t0`, `(P, n)` (the state at `t0` is given).
+    - `nodes`: the joint BVP state `(x, lambda)` at the start of segments `1..M-1`,
+      `(M - 1, n + P n)`.
+    """
+
+    costates0: Float[Array, "players state"]
+    nodes: Float[Array, "segments-1 bvp"]
+
+
+class MultipleShooting(eqx.Module):
+    """The shooting system of one game on `M` equal segments of `[t0, T]`.
+
+    The residual is the continuity defect of every segment join and the terminal co-state
+    condition `lambda_i(T) + grad_x g_i(x(T))`. The Jacobian is block bidiagonal: one
+    `(d, d)` block per segment flow (forward mode through diffrax), identity blocks, and
+    the terminal block. `newton_correction` eliminates the node corrections (condensing),
+    which leaves one `(P n, P n)` solve in the initial co-states per Newton step.
+    """
+
+    game: AbstractGame
+    num_segments: int = eqx.field(static=True)
+    steps_per_segment: int = eqx.field(static=True)
+
+    def segment_duration(self, t0):
+        return (self.game.horizon - t0) / self.num_segments
+
+    def node_states(self, y: ShootingUnknowns, x0) -> Float[Array, "segments bvp"]:
+        return jnp.concatenate([pack(x0, y.costates0)[None], y.nodes])
+
+    def _flow(self, z, h):
+        return segment_flow(self.game, z, h, self.steps_per_segment)
+
+    def terminal_residual(self, z_end: Float[Array, " bvp"]) -> Float[Array, " pn"]:
+        x, lam = unpack(self.game, z_end)
+        return (lam - terminal_costates(self.game, x)).reshape(-1)
+
+    def residual(self, y: ShootingUnknowns, args) -> tuple[Array, Array]:
+        """`(continuity defects (M-1, d), terminal defect (P n,))`."""
+        x0, t0 = args
+        zs = self.node_states(y, x0)
+        ends = jax.vmap(self._flow, in_axes=(0, None))(zs, self.segment_duration(t0))
+        return ends[:-1] - zs[1:], self.terminal_residual(ends[-1])
+
+    def newton_correction(
+        self, y: ShootingUnknowns, args
+    ) -> tuple[ShootingUnknowns, Scalar]:
+        """The full Newton correction at `y` and the max-abs residual there."""
+        x0, t0 = args
+        zs = self.node_states(y, x0)
+        h = self.segment_duration(t0)
+
+        def flow_and_jac(z):
+            jac, end = jax.jacfwd(lambda w: (self._flow(w, h),) * 2, has_aux=True)(z)
+            return end, jac
+
+        ends, jacs = jax.vmap(flow_and_jac)(zs)
+        defects = ends[:-1] - zs[1:]
+        c = self.terminal_residual(ends[-1])
+        c_jac = jax.jacfwd(self.terminal_residual)(ends[-1])
+        n = self.game.state_dim
+        d = zs.shape[-1]
+        pn = d - n
+        # dz_j = S_j a + s_j with dz_0 = (0, a); dz_{j+1} = G_j dz_j + defect_j.
+        S0 = jnp.zeros((d, pn), zs.dtype).at[n:, :].set(jnp.eye(pn, dtype=zs.dtype))
+        s0 = jnp.zeros(d, zs.dtype)
+
+        def propagate(carry, inputs):
+            S, s = carry
+            G, r = inputs
+            nxt = (G @ S, G @ s + r)
+            return nxt, nxt
+
+        (S_last, s_last), (S_rest, s_rest) = jax.lax.scan(
+            propagate, (S0, s0), (jacs[:-1], defects)
+        )
+        K = c_jac @ (jacs[-1] @ S_last)
+        k = c + c_jac @ (jacs[-1] @ s_last)
+        a = jnp.linalg.solve(K, -k)
+        dnodes = jnp.einsum("jdp,p->jd", S_rest, a) + s_rest
+        residual = jnp.maximum(jnp.max(jnp.abs(defects)), jnp.max(jnp.abs(c)))
+        return ShootingUnknowns(a.reshape(y.costates0.shape), dnodes), residual
+
+
+class _ShootingNewtonState(eqx.Module):
+    residual: Scalar
+    step_size: Scalar
+    step: Array
+
+
+class ShootingNewton(optx.AbstractRootFinder):
+    """Newton's method for a `MultipleShooting` system, with a limited step length.
+
+    Each step takes the condensed Newton correction, scaled down so that no unknown moves
+    by more than `max_step`; that step control is what keeps Newton in the basin of the
+    equilibrium its initial guess points at (SPEC.md: undamped Newton jumps between
+    equilibria). Terminates once the max-abs residual is below `atol`.
+
+    Pass the system as `options={"shooting": MultipleShooting(...)}` to
+    `optimistix.root_find`, with `fn = shooting.residual` and `args = (x0, t0)`.
+    """
+
+    rtol: float
+    atol: float
+    max_step: float = 20.0
+    norm: Any = optx.max_norm
+
+    def init(self, fn, y, args, options, f_struct, aux_struct, tags):
+        del fn, y, args, options, f_struct, aux_struct, tags
+        inf = jnp.array(jnp.inf)
+        return _ShootingNewtonState(residual=inf, step_size=inf, step=jnp.array(0))
+
+    def step(self, fn, y, args, options, state, tags):
+        del fn, tags
+        shooting: MultipleShooting = options["shooting"]
+        dy, residual = shooting.newton_correction(y, args)
+        size = self.norm(dy)
+        scale = jnp.minimum(1.0, self.max_step / size)
+        new_y = jax.tree.map(lambda a, b: a + scale * b, y, dy)
+        new_state = _ShootingNewtonState(
+            residual=residual, step_size=scale * size, step=state.step + 1
+        )
+        return new_y, new_state, None
+
+    def terminate(self, fn, y, args, options, state, tags):
+        del fn, y, args, options, tags
+        done = state.residual < self.atol
+        bad = ~jnp.isfinite(state.residual) & (state.step > 0)
+        result = optx.RESULTS.where(
+            bad, optx.RESULTS.nonlinear_divergence, optx.RESULTS.successful
+        )
+        return done | bad, result
+
+    def postprocess(self, fn, y, aux, args, options, state, tags, result):
+        return y, aux, {"residual": state.residual}
+
+
+def solve_shooting(
+    shooting: MultipleShooting,
+    y0: ShootingUnknowns,
+    x0: Float[Array, " state"],
+    t0: Float[Array, ""],
+    solver: ShootingNewton,
+    max_steps: int,
+) -> optx.Solution:
+    """Run `solver` on the shooting system from `y0` (one lane; `vmap` it)."""
+    return optx.root_find(
+        shooting.residual,
+        solver,
+        y0,
+        args=(x0, t0),
+        options={"shooting": shooting},
+        max_steps=max_steps,
+        throw=False,
+    )
+
+

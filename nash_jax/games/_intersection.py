@@ -1,0 +1,183 @@
+"""The uncontrolled-intersection game of the paper (SPEC.md), for two or more players."""
+
+from typing import ClassVar
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from .._game import AbstractGame
+from .._x64 import enable_x64
+
+
+def _zone_factor(d, theta, gamma, R, L, W):
+    """`s(d, theta) = sigmoid(gamma (d - R/2 + theta W/2)) sigmoid(-gamma (d - (R+W)/2 - L))`."""
+    return jax.nn.sigmoid(gamma * (d - R / 2 + theta * W / 2)) * jax.nn.sigmoid(
+        -gamma * (d - (R + W) / 2 - L)
+    )
+
+
+class IntersectionGame(AbstractGame):
+    """Players on roads that cross at one intersection; state `(d_1, v_1, d_2, v_2, ...)`.
+
+    Dynamics `d_i' = v_i`, `v_i' = u_i`. Losses `l_i = u_i^2 + phi_i(x)` with the softened
+    collision penalty `phi_i = b s(d_i, theta_i) sum_{j != i} s(d_j, 1)` (pairwise; for two
+    players exactly the paper's `b s(d_i, theta_i) s(d_-i, 1)`), and
+    `g_i = -alpha d_i(T) + (v_i(T) - vbar)^2`. Build it with `nash_jax.intersection`, which
+    validates the parameters.
+    """
+
+    n_players: int = eqx.field(static=True)
+    state_dim: int = eqx.field(static=True)
+    player_states: tuple[tuple[int, ...], ...] = eqx.field(static=True)
+    horizon: Float[Array, ""]
+    control_lower: Float[Array, " players"]
+    control_upper: Float[Array, " players"]
+    R: Float[Array, ""]
+    L: Float[Array, ""]
+    W: Float[Array, ""]
+    b: Float[Array, ""]
+    gamma: Float[Array, ""]
+    theta: Float[Array, " players"]
+    alpha: Float[Array, ""]
+    vbar: Float[Array, ""]
+    control_law: ClassVar[str] = "quadratic"
+
+    def dynamics(self, x, u):
+        v = x[1::2]
+        return jnp.stack([v, u], axis=-1).reshape(-1)
+
+    def collision_penalty(self, x: Float[Array, " state"]) -> Float[Array, " players"]:
+        """`phi_i(x)` for every player."""
+        d = x[0::2]
+        own = _zone_factor(d, self.theta, self.gamma, self.R, self.L, self.W)
+        other = _zone_factor(d, 1.0, self.gamma, self.R, self.L, self.W)
+        return self.b * own * (jnp.sum(other) - other)
+
+    def running_loss(self, x, u):
+        return u**2 + self.collision_penalty(x)
+
+    def terminal_loss(self, x):
+        d, v = x[0::2], x[1::2]
+        return -self.alpha * d + (v - self.vbar) ** 2
+
+    def collision_zone(self) -> tuple[Float[Array, ""], Float[Array, ""]]:
+        """The box `[R/2 - W/2, R/2 + W/2 + L]` each position must be in for a collision."""
+        return self.R / 2 - self.W / 2, self.R / 2 + self.W / 2 + self.L
+
+    def guess_controls(self):
+        if self.n_players == 2:
+            # SPEC.md's seven constant-acceleration guesses: both cruise, one player
+            # passes first (mild and hard), both speed up, both slow down.
+            return jnp.asarray(
+                [(0, 0), (5, -5), (-5, 5), (10, -5), (-5, 10), (5, 5), (-5, -5)],
+                dtype=self.horizon.dtype,
+            )
+        # Every player cruises, or one player goes first while the others brake.
+        rows = [jnp.zeros(self.n_players)]
+        for i in range(self.n_players):
+            rows.append(jnp.full(self.n_players, -5.0).at[i].set(5.0))
+            rows.append(jnp.full(self.n_players, 5.0).at[i].set(-5.0))
+        return jnp.clip(jnp.stack(rows), self.control_lower, self.control_upper)
+
+    def initial_state_box(self):
+        lo = jnp.tile(jnp.asarray([15.0, 18.0]), self.n_players)
+        hi = jnp.tile(jnp.asarray([20.0, 25.0]), self.n_players)
+        return lo, hi
+
+
+_DEFAULTS = dict(
+    R=70.0, L=3.0, W=1.5, b=1e4, gamma=5.0, theta=5.0, alpha=1e-6, vbar=18.0, T=3.0,
+    u_min=-5.0, u_max=10.0,
+)  # fmt: skip
+
+
+def _concrete(name, value):
+    """`value` as a numpy array, or `None` when it is traced (validation is skipped)."""
+    if isinstance(value, jax.core.Tracer):
+        return None
+    arr = np.asarray(value, dtype=float)
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"intersection: `{name}` must be finite, got {value!r}")
+    return arr
+
+
+def intersection(n_players: int = 2, **overrides) -> IntersectionGame:
+    """The paper's uncontrolled-intersection game with SPEC.md's values as defaults.
+
+    **Arguments:**
+    - `n_players`: number of players (>= 2), each on its own road through the intersection.
+    - `**overrides`: any of `R` (road length, m, > 0), `L` (car length, m, >= 0), `W`
+      (car width, m, >= 0), `b` (penalty height, >= 0), `gamma` (penalty sharpness, >= 0),
+      `theta` (safety-buffer factor, scalar or one per player, >= 0), `alpha` (reward per
+      metre travelled), `vbar` (target speed, m/s), `T` (horizon, s, > 0), `u_min`, `u_max`
+      (acceleration bounds, scalar or one per player, `u_min < u_max`).
+
+    **Returns:** an `IntersectionGame`.
+
+    **Raises:** `ValueError` naming the field for an unknown or inconsistent parameter.
+    """
+    if not isinstance(n_players, int) or n_players < 2:
+        raise ValueError(f"intersection: `n_players` must be an integer >= 2, got {n_players!r}")
+    unknown = set(overrides) - set(_DEFAULTS)
+    if unknown:
+        raise ValueError(
+            f"intersection: unknown parameter(s) {sorted(unknown)}; accepted: {sorted(_DEFAULTS)}"
+        )
+    p = {**_DEFAULTS, **overrides}
+    checks = {
+        "R": (lambda a: a > 0, "> 0"),
+        "L": (lambda a: a >= 0, ">= 0"),
+        "W": (lambda a: a >= 0, ">= 0"),
+        "b": (lambda a: a >= 0, ">= 0"),
+        "gamma": (lambda a: a >= 0, ">= 0"),
+        "theta": (lambda a: a >= 0, ">= 0"),
+        "T": (lambda a: a > 0, "> 0"),
+    }
+    concrete = {name: _concrete(name, value) for name, value in p.items()}
+    for name, (ok, accepted) in checks.items():
+        arr = concrete[name]
+        if arr is not None and not np.all(ok(arr)):
+            raise ValueError(f"intersection: `{name}` must be {accepted}, got {p[name]!r}")
+    for name in ("theta", "u_min", "u_max"):
+        arr = concrete[name]
+        if arr is not None and arr.shape not in ((), (n_players,)):
+            raise ValueError(
+                f"intersection: `{name}` must be a scalar or have shape ({n_players},), "
+                f"got shape {arr.shape}"
+            )
+    lo, hi = concrete["u_min"], concrete["u_max"]
+    if lo is not None and hi is not None and not np.all(lo < hi):
+        raise ValueError(
+            f"intersection: `u_min` must be < `u_max`, got u_min={p['u_min']!r}, "
+            f"u_max={p['u_max']!r}"
+        )
+    enable_x64()
+    dtype = jnp.float64
+
+    def scalar(name):
+        return jnp.asarray(p[name], dtype=dtype)
+
+    def per_player(name):
+        return jnp.broadcast_to(jnp.asarray(p[name], dtype=dtype), (n_players,))
+
+    return IntersectionGame(
+        n_players=n_players,
+        state_dim=2 * n_players,
+        player_states=tuple((2 * i, 2 * i + 1) for i in range(n_players)),
+        horizon=scalar("T"),
+        control_lower=per_player("u_min"),
+        control_upper=per_player("u_max"),
+        R=scalar("R"),
+        L=scalar("L"),
+        W=scalar("W"),
+        b=scalar("b"),
+        gamma=scalar("gamma"),
+        theta=per_player("theta"),
+        alpha=scalar("alpha"),
+        vbar=scalar("vbar"),
+    )
+
+
