@@ -2,7 +2,17 @@
 
 Float64: the BVP entry points (`intersection`, `solve`) switch JAX to float64
 (`jax_enable_x64`) when called; arrays made before that keep their dtype.
+
+XLA:CPU: jaxlib 0.10's YNNPACK reduction fusion runs the small reductions of the
+autodiff-derived vector fields about 8x slower (jax-ml/jax#37465, and a wrong-result bug
+in that path, jax-ml/jax#39103). Importing nash_jax before JAX starts its CPU backend adds
+`--xla_cpu_experimental_ynn_fusion_type=` to `XLA_FLAGS` to turn that fusion off; set
+`NASH_JAX_KEEP_XLA_FLAGS=1` to leave `XLA_FLAGS` alone.
 """
+
+from ._xla_flags import disable_ynn_fusion as _disable_ynn_fusion
+
+_disable_ynn_fusion()
 
 from ._equilibria import Equilibria as Equilibria
 from ._game import AbstractGame as AbstractGame
@@ -27,3 +37,4 @@ from .games._intersection import (
 )
 
 __version__ = "0.1.0"
+from ._sampling import latin_hypercube as latin_hypercube

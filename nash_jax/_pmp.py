@@ -31,7 +31,8 @@ def hamiltonians(
 
     **Returns:** `(P,)` Hamiltonians.
     """
-    return costates @ game.dynamics(x, u) - game.running_loss(x, u)
+    # An elementwise product, not `@`: batched tiny matmuls are slow on CPU under vmap.
+    return jnp.sum(costates * game.dynamics(x, u), axis=-1) - game.running_loss(x, u)
 
 
 def _own_hamiltonian_derivatives(game, x, costates, u):

@@ -61,8 +61,9 @@ class MultipleShooting(eqx.Module):
 
     def newton_correction(
         self, y: ShootingUnknowns, args
-    ) -> tuple[ShootingUnknowns, Scalar]:
-        """The full Newton correction at `y` and the max-abs residual there."""
+    ) -> tuple[ShootingUnknowns, Scalar, Scalar]:
+        """The full Newton correction at `y`, and the max-abs residual and the sum of
+        squared residuals there."""
         x0, t0 = args
         zs = self.node_states(y, x0)
         h = self.segment_duration(t0)
@@ -96,7 +97,8 @@ class MultipleShooting(eqx.Module):
         a = jnp.linalg.solve(K, -k)
         dnodes = jnp.einsum("jdp,p->jd", S_rest, a) + s_rest
         residual = jnp.maximum(jnp.max(jnp.abs(defects)), jnp.max(jnp.abs(c)))
-        return ShootingUnknowns(a.reshape(y.costates0.shape), dnodes), residual
+        merit = jnp.sum(defects**2) + jnp.sum(c**2)
+        return ShootingUnknowns(a.reshape(y.costates0.shape), dnodes), residual, merit
 
 
 class _ShootingNewtonState(eqx.Module):
@@ -106,12 +108,14 @@ class _ShootingNewtonState(eqx.Module):
 
 
 class ShootingNewton(optx.AbstractRootFinder):
-    """Newton's method for a `MultipleShooting` system, with a limited step length.
+    """Newton's method for a `MultipleShooting` system, with step-length control.
 
     Each step takes the condensed Newton correction, scaled down so that no unknown moves
-    by more than `max_step`; that step control is what keeps Newton in the basin of the
-    equilibrium its initial guess points at (SPEC.md: undamped Newton jumps between
-    equilibria). Terminates once the max-abs residual is below `atol`.
+    by more than `max_step`, then backtracks: of the trial lengths `backtracking` (all
+    evaluated at once, one segment sweep each), it keeps the longest that lowers the sum
+    of squared residuals by the Armijo fraction, else the shortest. Step control is what
+    keeps Newton in the basin of the equilibrium its guess points at (SPEC.md: undamped
+    Newton jumps between equilibria). Terminates once the max-abs residual is below `atol`.
 
     Pass the system as `options={"shooting": MultipleShooting(...)}` to
     `optimistix.root_find`, with `fn = shooting.residual` and `args = (x0, t0)`.
@@ -120,6 +124,8 @@ class ShootingNewton(optx.AbstractRootFinder):
     rtol: float
     atol: float
     max_step: float = 20.0
+    backtracking: tuple[float, ...] = (1.0,)
+    armijo: float = 1e-4
     norm: Any = optx.max_norm
 
     def init(self, fn, y, args, options, f_struct, aux_struct, tags):
@@ -130,9 +136,23 @@ class ShootingNewton(optx.AbstractRootFinder):
     def step(self, fn, y, args, options, state, tags):
         del fn, tags
         shooting: MultipleShooting = options["shooting"]
-        dy, residual = shooting.newton_correction(y, args)
+        dy, residual, merit = shooting.newton_correction(y, args)
         size = self.norm(dy)
         scale = jnp.minimum(1.0, self.max_step / size)
+        if len(self.backtracking) > 1:
+            lengths = scale * jnp.asarray(self.backtracking)
+
+            def trial_merit(length):
+                trial = jax.tree.map(lambda a, b: a + length * b, y, dy)
+                defects, terminal = shooting.residual(trial, args)
+                m = jnp.sum(defects**2) + jnp.sum(terminal**2)
+                return jnp.where(jnp.isfinite(m), m, jnp.inf)
+
+            merits = jax.vmap(trial_merit)(lengths)
+            accept = merits <= (1.0 - 2 * self.armijo * lengths) * merit
+            # the longest accepted trial (trials are ordered longest first), else shortest
+            index = jnp.where(jnp.any(accept), jnp.argmax(accept), len(self.backtracking) - 1)
+            scale = lengths[index]
         new_y = jax.tree.map(lambda a, b: a + scale * b, y, dy)
         new_state = _ShootingNewtonState(
             residual=residual, step_size=scale * size, step=state.step + 1

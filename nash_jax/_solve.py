@@ -23,32 +23,63 @@ class SolverOptions(eqx.Module):
 
     - `num_segments`: shooting segments `M` on `[t0, T]`.
     - `steps_per_segment`: fixed RK4 steps per segment.
-    - `max_iterations`: Newton iterations per guess.
+    - `max_iterations`: Newton iterations per guess before it counts as failed.
+    - `round_iterations`: Newton iterations per compiled round (see `solve`).
     - `max_step`: largest change of any unknown in one Newton step (step-length control).
+    - `backtracking`: trial fractions of that step, longest first; the longest one that
+      lowers the squared residual (Armijo) is taken. `(1.0,)` turns backtracking off.
     - `tol`: a guess has converged when its max-abs shooting residual is below `tol`.
     """
 
     num_segments: int = eqx.field(static=True, default=30)
-    steps_per_segment: int = eqx.field(static=True, default=20)
+    steps_per_segment: int = eqx.field(static=True, default=10)
     max_iterations: int = eqx.field(static=True, default=40)
-    max_step: float = eqx.field(static=True, default=20.0)
+    round_iterations: int = eqx.field(static=True, default=5)
+    max_step: float = eqx.field(static=True, default=1000.0)
+    backtracking: tuple[float, ...] = eqx.field(
+        static=True, default=(1.0, 0.5, 0.25, 0.125, 0.0625)
+    )
     tol: float = eqx.field(static=True, default=1e-6)
 
+    def __check_init__(self):
+        if self.num_segments < 1 or self.steps_per_segment < 1:
+            raise ValueError("SolverOptions: `num_segments` and `steps_per_segment` must be >= 1")
+        if self.max_iterations < 1 or self.round_iterations < 1:
+            raise ValueError("SolverOptions: `max_iterations` and `round_iterations` must be >= 1")
+        if not self.max_step > 0:
+            raise ValueError(f"SolverOptions: `max_step` must be > 0, got {self.max_step}")
+        if not self.backtracking or not all(0 < b <= 1 for b in self.backtracking):
+            raise ValueError("SolverOptions: `backtracking` must be fractions in (0, 1]")
+        if not self.tol > 0:
+            raise ValueError(f"SolverOptions: `tol` must be > 0, got {self.tol}")
 
-def _lane(game, options: SolverOptions, x0, t0, controls):
-    """Solve one (state, guess) lane; returns unknowns, values, residual, iterations, ok."""
-    shooting = MultipleShooting(game, options.num_segments, options.steps_per_segment)
-    y0 = constant_control_guess(game, x0, t0, controls, options.num_segments)
-    # The residual test inside Newton is `atol`; rtol is unused by ShootingNewton.
-    solver = ShootingNewton(rtol=0.0, atol=options.tol, max_step=options.max_step)
-    sol = solve_shooting(shooting, y0, x0, t0, solver, options.max_iterations)
-    y = sol.value
-    zs, costs, residual = _trajectory(shooting, y, x0, t0, save_steps=False)
-    x_end = unpack(game, zs[-1, -1])[0]
-    values = jnp.sum(costs, axis=0) + game.terminal_loss(x_end)
-    ok = (sol.result == optx.RESULTS.successful) & (residual < options.tol)
-    ok = ok & jnp.all(jnp.isfinite(values))
-    return y, values, residual, sol.stats["num_steps"], ok
+    def shooting(self, game: AbstractGame) -> MultipleShooting:
+        return MultipleShooting(game, self.num_segments, self.steps_per_segment)
+
+    def newton(self) -> ShootingNewton:
+        # The residual test is `atol`; ShootingNewton does not use `rtol`.
+        return ShootingNewton(
+            rtol=0.0, atol=self.tol, max_step=self.max_step, backtracking=self.backtracking
+        )
+
+
+@eqx.filter_jit
+def _initial_unknowns(game, options: SolverOptions, x0, t0, controls):
+    guess = lambda x, t, u: constant_control_guess(game, x, t, u, options.num_segments)  # noqa: E731
+    return jax.vmap(guess)(x0, t0, controls)
+
+
+@eqx.filter_jit
+def _newton_round(game, options: SolverOptions, x0, t0, y):
+    """`options.round_iterations` Newton iterations on every lane (one compiled program)."""
+    shooting = options.shooting(game)
+
+    def lane(x, t, y_lane):
+        sol = solve_shooting(shooting, y_lane, x, t, options.newton(), options.round_iterations)
+        done = sol.result == optx.RESULTS.successful
+        return sol.value, done, sol.stats["num_steps"]
+
+    return jax.vmap(lane)(x0, t0, y)
 
 
 def _trajectory(shooting: MultipleShooting, y: ShootingUnknowns, x0, t0, save_steps):
@@ -63,54 +94,100 @@ def _trajectory(shooting: MultipleShooting, y: ShootingUnknowns, x0, t0, save_st
     terminal = shooting.terminal_residual(zs[-1, -1])
     residual = jnp.maximum(jnp.max(jnp.abs(defects)), jnp.max(jnp.abs(terminal)))
     residual = jnp.where(jnp.isfinite(residual), residual, jnp.inf)
-    return zs, costs, residual
+    x_end = unpack(shooting.game, zs[-1, -1])[0]
+    values = jnp.sum(costs, axis=0) + shooting.game.terminal_loss(x_end)
+    return zs, values, residual
 
 
 @eqx.filter_jit
-def _solve_batch(game, options: SolverOptions, x0, t0, controls):
-    """All states x all guesses in one program; keeps the best converged guess per state."""
-    lanes = jax.vmap(  # over states
-        jax.vmap(_lane, in_axes=(None, None, None, None, 0)),  # over guesses
-        in_axes=(None, None, 0, 0, None),
-    )
-    y, values, residual, iterations, ok = lanes(game, options, x0, t0, controls)
-    total = jnp.where(ok, jnp.sum(values, axis=-1), jnp.inf)
-    converged = jnp.any(ok, axis=1)
-    best = jnp.where(converged, jnp.argmin(total, axis=1), jnp.argmin(residual, axis=1))
-    y_best = jax.tree.map(lambda a: jax.vmap(lambda ai, bi: ai[bi])(a, best), y)
+def _evaluate(game, options: SolverOptions, x0, t0, y):
+    """Values and residuals of every lane's final unknowns."""
+    shooting = options.shooting(game)
 
-    shooting = MultipleShooting(game, options.num_segments, options.steps_per_segment)
+    def lane(x, t, y_lane):
+        _, values, residual = _trajectory(shooting, y_lane, x, t, save_steps=False)
+        return values, residual
 
-    def dense(yb, x0b, t0b):
+    return jax.vmap(lane)(x0, t0, y)
+
+
+@eqx.filter_jit
+def _dense(game, options: SolverOptions, x0, t0, y):
+    """States, co-states and controls at every RK4 step of the winning lanes."""
+    shooting = options.shooting(game)
+
+    def lane(x0b, t0b, yb):
         zs, _, res = _trajectory(shooting, yb, x0b, t0b, save_steps=True)
-        # drop each segment's last point (it duplicates the next segment's first) but the
-        # final one
+        # each segment's last point repeats the next segment's first; keep the final one
         z = jnp.concatenate([zs[:, :-1].reshape(-1, zs.shape[-1]), zs[-1, -1:]])
         x, lam = unpack(game, z)
         u = jax.vmap(lambda xi, li: equilibrium_controls(game, xi, li))(x, lam)
         ts = jnp.linspace(t0b, game.horizon, z.shape[0])
         return ts, x, lam, u, res
 
-    ts, states, costates, controls_out, res = jax.vmap(dense)(y_best, x0, t0)
-    take = jax.vmap(lambda a, i: a[i])
-    best_values = jnp.where(converged[:, None], take(values, best), jnp.nan)
-    guess_values = jnp.where(ok[..., None], values, jnp.nan)
-    return Equilibria(
-        x0=x0,
-        t0=t0,
-        values=best_values,
-        converged=converged,
-        residual=res,
-        guess=best,
-        ts=ts,
-        states=states,
-        costates=costates,
-        controls=controls_out,
-        guess_values=guess_values,
-        guess_converged=ok,
-        guess_residual=residual,
-        guess_iterations=iterations,
-    )
+    return jax.vmap(lane)(x0, t0, y)
+
+
+def _map_batches(fn, size, *arrays):
+    """`fn` over leading-axis batches of exactly `size` (the last padded), concatenated."""
+    total = jax.tree.leaves(arrays)[0].shape[0]
+    outs = []
+    for start in range(0, total, size):
+        stop = min(start + size, total)
+        pad = size - (stop - start)
+        batch = jax.tree.map(lambda a: _pad(a[start:stop], pad), arrays)
+        out = fn(*batch)
+        outs.append(jax.tree.map(lambda a: np.asarray(a)[: size - pad], out))
+    return jax.tree.map(lambda *a: np.concatenate(a), *outs)
+
+
+def _pad(a, pad):
+    a = np.asarray(a)
+    return a if pad == 0 else np.concatenate([a, np.repeat(a[-1:], pad, axis=0)])
+
+
+def _take(tree, index):
+    return jax.tree.map(lambda a: a[index], tree)
+
+
+def _put(tree, index, values):
+    def put(a, v):
+        a[index] = v
+    jax.tree.map(put, tree, values)
+
+
+def _run_newton(game, options, x0, t0, y, slots, progress):
+    """Continuous batching: `slots` lanes per compiled round; a lane that converges or uses
+    up `max_iterations` leaves its slot, and the next pending lane takes it."""
+    total = x0.shape[0]
+    converged = np.zeros(total, dtype=bool)
+    iterations = np.zeros(total, dtype=np.int64)
+    pending = list(range(total))[::-1]
+    active = np.full(slots, -1)
+    finished = 0
+    while pending or np.any(active >= 0):
+        for k in np.flatnonzero(active < 0):
+            if not pending:
+                break
+            active[k] = pending.pop()
+        live = np.flatnonzero(active >= 0)
+        # idle slots recompute a live lane; their results are dropped
+        lanes = np.where(active >= 0, active, active[live[0]])
+        y_new, done, steps = _newton_round(
+            game, options, jnp.asarray(x0[lanes]), jnp.asarray(t0[lanes]),
+            jax.tree.map(lambda a: jnp.asarray(a[lanes]), y),
+        )
+        y_new, done, steps = jax.tree.map(np.asarray, (y_new, done, steps))
+        ids = active[live]
+        _put(y, ids, _take(y_new, live))
+        iterations[ids] += steps[live]
+        converged[ids] = done[live]
+        retire = done[live] | (iterations[ids] >= options.max_iterations)
+        active[live[retire]] = -1
+        finished += int(np.sum(retire))
+        if progress is not None:
+            progress(finished, total)
+    return y, converged, iterations
 
 
 def _check_inputs(game: AbstractGame, x0, t0, guesses):
@@ -160,7 +237,7 @@ def solve(
     """Open-loop Nash equilibria of `game` from each initial state, by batched multi-start
     multiple shooting.
 
-    Every (state, guess) pair is one lane of a single compiled program: diffrax integrates
+    Every (state, guess) pair is one lane of a compiled, vmapped program: diffrax integrates
     the Pontryagin BVP on each segment (RK4, fixed steps, forward-mode Jacobians), a
     step-limited Newton (`ShootingNewton`, run by `optimistix.root_find`) solves the
     condensed shooting system, and per state the converged guess with the lowest
@@ -173,9 +250,11 @@ def solve(
     - `guesses`: constant controls `(G, P)` to start Newton from; default
       `game.guess_controls()`.
     - `options`: `SolverOptions` (segments, RK4 steps, iterations, step limit, tolerance).
-    - `batch_size`: states per compiled call (the last batch is padded, so every batch
-      reuses one program); `None` for all at once.
-    - `progress`: optional callback `progress(done, total)` after each batch.
+    - `batch_size`: lanes (state x guess pairs) per compiled Newton round; `None` for all
+      lanes at once. Lanes are continuously batched: every `round_iterations` iterations,
+      lanes that converged or used up `max_iterations` leave and pending lanes take their
+      slots, so a batch costs the sum of its lanes' iterations, not the slowest lane's.
+    - `progress`: optional callback `progress(lanes_done, lanes_total)` after each round.
 
     **Returns:** an `Equilibria` with a leading axis of `N` (also for one state).
 
@@ -183,22 +262,49 @@ def solve(
     """
     enable_x64()
     x0, t0, guesses = _check_inputs(game, x0, t0, guesses)
-    game = jax.tree.map(lambda a: jnp.asarray(a, dtype=jnp.float64) if eqx.is_inexact_array(a) else a, game)
-    guesses = jnp.asarray(guesses)
-    N = x0.shape[0]
-    size = N if batch_size is None else min(batch_size, N)
-    parts = []
-    for start in range(0, N, size):
-        xb, tb = x0[start : start + size], t0[start : start + size]
-        pad = size - xb.shape[0]
-        if pad:
-            xb = np.concatenate([xb, np.repeat(xb[-1:], pad, axis=0)])
-            tb = np.concatenate([tb, np.repeat(tb[-1:], pad)])
-        out = _solve_batch(game, options, jnp.asarray(xb), jnp.asarray(tb), guesses)
-        out = jax.tree.map(lambda a: np.asarray(a)[: size - pad], out)
-        parts.append(out)
-        if progress is not None:
-            progress(min(start + size, N), N)
-    if len(parts) == 1:
-        return jax.tree.map(jnp.asarray, parts[0])
-    return jax.tree.map(lambda *a: jnp.asarray(np.concatenate(a)), *parts)
+    game = jax.tree.map(
+        lambda a: jnp.asarray(a, dtype=jnp.float64) if eqx.is_inexact_array(a) else a, game
+    )
+    N, G = x0.shape[0], guesses.shape[0]
+    # lanes: state-major, guess-minor
+    lane_x0 = np.repeat(x0, G, axis=0)
+    lane_t0 = np.repeat(t0, G)
+    lane_u = np.tile(guesses, (N, 1))
+    slots = N * G if batch_size is None else min(batch_size, N * G)
+    y = _map_batches(
+        lambda a, b, c: _initial_unknowns(game, options, a, b, c), slots, lane_x0, lane_t0, lane_u
+    )
+    y = jax.tree.map(np.array, y)
+    y, newton_ok, iterations = _run_newton(game, options, lane_x0, lane_t0, y, slots, progress)
+    values, residual = _map_batches(
+        lambda a, b, c: _evaluate(game, options, a, b, c), slots, lane_x0, lane_t0, y
+    )
+    ok = newton_ok & (residual < options.tol) & np.all(np.isfinite(values), axis=-1)
+    values = values.reshape(N, G, -1)
+    residual = residual.reshape(N, G)
+    ok = ok.reshape(N, G)
+    total = np.where(ok, values.sum(-1), np.inf)
+    converged = ok.any(axis=1)
+    best = np.where(converged, np.argmin(total, axis=1), np.argmin(residual, axis=1))
+    y_best = _take(y, np.arange(N) * G + best)
+    ts, states, costates, controls, res = _map_batches(
+        lambda a, b, c: _dense(game, options, a, b, c), min(slots, N), x0, t0, y_best
+    )
+    best_values = np.where(converged[:, None], values[np.arange(N), best], np.nan)
+    eq = Equilibria(
+        x0=x0,
+        t0=t0,
+        values=best_values,
+        converged=converged,
+        residual=res,
+        guess=best,
+        ts=ts,
+        states=states,
+        costates=costates,
+        controls=controls,
+        guess_values=np.where(ok[..., None], values, np.nan),
+        guess_converged=ok,
+        guess_residual=residual,
+        guess_iterations=iterations.reshape(N, G),
+    )
+    return jax.tree.map(jnp.asarray, eq)
