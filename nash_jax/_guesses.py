@@ -34,7 +34,8 @@ def constant_control_guess(
     - `num_segments`: `M`; the guess is evaluated at the `M` segment starts.
     - `steps_per_segment`: RK4 steps for the state rollout.
 
-    **Returns:** `ShootingUnknowns` with `costates0 (P, n)` and `nodes (M-1, n + P n)`.
+    **Returns:** `ShootingUnknowns` of the full system: `costates0 (P n,)` and
+    `nodes (M-1, n + P n)`.
     """
     u = jnp.clip(controls, game.control_lower, game.control_upper)
     ts = jnp.linspace(t0, game.horizon, num_segments + 1)
@@ -62,4 +63,4 @@ def constant_control_guess(
 
     lams = jax.vmap(costates_at)(xs)
     nodes = jax.vmap(pack)(xs[1:], lams[1:])
-    return ShootingUnknowns(costates0=lams[0], nodes=nodes)
+    return ShootingUnknowns(costates0=lams[0].reshape(-1), nodes=nodes)

@@ -3,6 +3,7 @@
 from typing import ClassVar
 
 import diffrax
+import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
@@ -45,38 +46,55 @@ def unpack(game: AbstractGame, z):
     return z[..., :n], z[..., n:].reshape(*z.shape[:-1], game.n_players, n)
 
 
-def _augmented_field(t, y, game):
-    """The BVP vector field, with the running losses appended as quadrature states."""
-    del t
-    z, _ = y
-    x, lam = unpack(game, z)
-    u = equilibrium_controls(game, x, lam)
-    dx, dlam = pmp_vector_field(game, x, lam)
-    return pack(dx, dlam), game.running_loss(x, u)
+def _expand(game, w, active):
+    """Full BVP state from its `active` components, the others zero."""
+    if active is None:
+        return w
+    d = game.state_dim * (1 + game.n_players)
+    return jnp.zeros(d, w.dtype).at[np.asarray(active)].set(w)
 
 
-def _field(t, z, game):
-    del t
-    x, lam = unpack(game, z)
-    dx, dlam = pmp_vector_field(game, x, lam)
-    return pack(dx, dlam)
+class _Field(eqx.Module):
+    """The BVP vector field on the components `active` of `z` (all when `None`), the
+    others held at zero: exact when nothing active depends on them (see
+    `nash_jax.active_components`). With `with_losses`, the players' running losses are
+    appended as quadrature states."""
+
+    active: tuple[int, ...] | None = eqx.field(static=True)
+    with_losses: bool = eqx.field(static=True, default=False)
+
+    def __call__(self, t, y, game):
+        del t
+        w = y[0] if self.with_losses else y
+        x, lam = unpack(game, _expand(game, w, self.active))
+        dx, dlam = pmp_vector_field(game, x, lam)
+        dz = pack(dx, dlam)
+        dw = dz if self.active is None else dz[np.asarray(self.active)]
+        if not self.with_losses:
+            return dw
+        return dw, game.running_loss(x, equilibrium_controls(game, x, lam))
 
 
 def segment_flow(
-    game: AbstractGame, z0: Float[Array, " bvp"], duration: Float[Array, ""], steps: int
+    game: AbstractGame,
+    z0: Float[Array, " bvp"],
+    duration: Float[Array, ""],
+    steps: int,
+    active: tuple[int, ...] | None = None,
 ) -> Float[Array, " bvp"]:
     """`z(t + duration)` from `z(t) = z0` with `steps` RK4 steps.
 
     **Arguments:**
     - `game`: the game whose Pontryagin BVP is integrated.
-    - `z0`: joint BVP state `(n + P n,)`.
+    - `z0`: joint BVP state `(n + P n,)`, or its `active` components.
     - `duration`: segment length (> 0).
     - `steps`: number of fixed RK4 steps.
+    - `active`: integrate only these components of `z` (the others held at zero).
 
-    **Returns:** the BVP state at the end of the segment.
+    **Returns:** the BVP state (or its active components) at the end of the segment.
     """
     sol = diffrax.diffeqsolve(
-        diffrax.ODETerm(_field),
+        diffrax.ODETerm(_Field(active)),
         RK4(),
         t0=0.0,
         t1=duration,
@@ -98,6 +116,7 @@ def segment_trajectory(
     duration: Float[Array, ""],
     steps: int,
     save_steps: bool = True,
+    active: tuple[int, ...] | None = None,
 ) -> tuple[Float[Array, "saved bvp"], Float[Array, " players"]]:
     """The BVP state along a segment, and the running losses integrated over it (the same
     RK4 steps, with the losses as quadrature states).
@@ -114,7 +133,7 @@ def segment_trajectory(
         else diffrax.SaveAt(t1=True)
     )
     sol = diffrax.diffeqsolve(
-        diffrax.ODETerm(_augmented_field),
+        diffrax.ODETerm(_Field(active, with_losses=True)),
         RK4(),
         t0=0.0,
         t1=duration,

@@ -8,6 +8,7 @@ so the co-states of all players form a `(P, n)` array.
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
 from ._game import AbstractGame
@@ -115,3 +116,44 @@ def pmp_vector_field(
     """
     u = equilibrium_controls(game, x, costates)
     return game.dynamics(x, u), costate_dynamics(game, x, costates, u)
+
+
+def active_components(
+    game: AbstractGame, key: jax.Array | None = None, samples: int = 16
+) -> tuple[int, ...]:
+    """The components of the BVP state `z = (x, lambda_1, ..., lambda_P)` that the state
+    trajectory depends on: the state, every co-state entry that moves a control, and,
+    transitively, every entry those depend on. The rest (e.g. a player's co-state on
+    another player's state in the intersection game) feed nothing back and can be
+    recovered after the shooting system in the active components is solved.
+
+    The dependency pattern is read off the vector field's Jacobian at `samples` random
+    points (states spread around the game's initial-state box, small co-states so the
+    controls are inside their box). A dependency missed this way cannot produce a wrong
+    answer silently: `solve` checks the full system's residual of every solution.
+
+    **Returns:** sorted indices into `z`, starting with `0..n-1`.
+    """
+    n, P = game.state_dim, game.n_players
+    key = jax.random.PRNGKey(0) if key is None else key
+    kx, kl = jax.random.split(key)
+    box = game.initial_state_box()
+    lo, hi = (jnp.zeros(n) - 1.0, jnp.zeros(n) + 1.0) if box is None else box
+    centre, spread = 0.5 * (lo + hi), jnp.maximum(hi - lo, 1.0)
+    xs = centre + 4 * spread * jax.random.normal(kx, (samples, n), dtype=centre.dtype)
+    lams = 0.1 * jax.random.normal(kl, (samples, P, n), dtype=centre.dtype)
+
+    def field(z):
+        x, lam = z[:n], z[n:].reshape(P, n)
+        dx, dlam = pmp_vector_field(game, x, lam)
+        return jnp.concatenate([dx, dlam.reshape(-1)])
+
+    zs = jnp.concatenate([xs, lams.reshape(samples, -1)], axis=1)
+    jac = jax.vmap(jax.jacfwd(field))(zs)
+    depends = np.asarray(jnp.any(jnp.abs(jac) > 0, axis=0))  # [a, b]: F_a uses z_b
+    active = set(range(n))
+    while True:
+        grown = active | {b for a in active for b in np.flatnonzero(depends[a])}
+        if grown == active:
+            return tuple(int(i) for i in sorted(active))
+        active = grown

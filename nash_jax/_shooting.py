@@ -5,24 +5,26 @@ from typing import Any
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Float, Scalar
 
 from ._game import AbstractGame
-from ._integrate import pack, segment_flow, unpack
+from ._integrate import segment_flow
 from ._pmp import terminal_costates
 
 
 class ShootingUnknowns(eqx.Module):
     """The unknowns of the shooting system.
 
-    - `costates0`: the co-states at `t0`, `(P, n)` (the state at `t0` is given).
-    - `nodes`: the joint BVP state `(x, lambda)` at the start of segments `1..M-1`,
-      `(M - 1, n + P n)`.
+    - `costates0`: the (active) co-state entries at `t0`, `(m,)`; the state at `t0` is
+      given.
+    - `nodes`: the (active components of the) joint BVP state `(x, lambda)` at the start
+      of segments `1..M-1`, `(M - 1, n + m)`.
     """
 
-    costates0: Float[Array, "players state"]
-    nodes: Float[Array, "segments-1 bvp"]
+    costates0: Float[Array, " m"]
+    nodes: Float[Array, "segments-1 a"]
 
 
 class MultipleShooting(eqx.Module):
@@ -30,30 +32,52 @@ class MultipleShooting(eqx.Module):
 
     The residual is the continuity defect of every segment join and the terminal co-state
     condition `lambda_i(T) + grad_x g_i(x(T))`. The Jacobian is block bidiagonal: one
-    `(d, d)` block per segment flow (forward mode through diffrax), identity blocks, and
+    `(a, a)` block per segment flow (forward mode through diffrax), identity blocks, and
     the terminal block. `newton_correction` eliminates the node corrections (condensing),
-    which leaves one `(P n, P n)` solve in the initial co-states per Newton step.
+    which leaves one `(m, m)` solve in the initial co-states per Newton step.
+
+    `active` (from `nash_jax.active_components`) restricts the system to the components
+    of `z = (x, lambda)` the trajectory depends on (`a = n + m` of them); `None` keeps all
+    `n + P n`.
     """
 
     game: AbstractGame
     num_segments: int = eqx.field(static=True)
     steps_per_segment: int = eqx.field(static=True)
+    active: tuple[int, ...] | None = eqx.field(static=True, default=None)
+
+    def _costate_index(self):
+        """Indices of the active co-state entries in the flat `(P n,)` co-states."""
+        n, P = self.game.state_dim, self.game.n_players
+        if self.active is None:
+            return np.arange(P * n)
+        return np.asarray(self.active[n:]) - n
+
+    def reduce(self, z: Float[Array, "... bvp"]) -> Float[Array, "... a"]:
+        """The active components of full BVP states."""
+        return z if self.active is None else z[..., np.asarray(self.active)]
+
+    def expand(self, w: Float[Array, "... a"], z: Float[Array, "... bvp"]) -> Array:
+        """Full BVP states `z` with their active components replaced by `w`."""
+        return w if self.active is None else z.at[..., np.asarray(self.active)].set(w)
 
     def segment_duration(self, t0):
         return (self.game.horizon - t0) / self.num_segments
 
-    def node_states(self, y: ShootingUnknowns, x0) -> Float[Array, "segments bvp"]:
-        return jnp.concatenate([pack(x0, y.costates0)[None], y.nodes])
+    def node_states(self, y: ShootingUnknowns, x0) -> Float[Array, "segments a"]:
+        return jnp.concatenate([jnp.concatenate([x0, y.costates0])[None], y.nodes])
 
-    def _flow(self, z, h):
-        return segment_flow(self.game, z, h, self.steps_per_segment)
+    def _flow(self, w, h):
+        return segment_flow(self.game, w, h, self.steps_per_segment, self.active)
 
-    def terminal_residual(self, z_end: Float[Array, " bvp"]) -> Float[Array, " pn"]:
-        x, lam = unpack(self.game, z_end)
-        return (lam - terminal_costates(self.game, x)).reshape(-1)
+    def terminal_residual(self, w_end: Float[Array, " a"]) -> Float[Array, " m"]:
+        n = self.game.state_dim
+        x, lam = w_end[:n], w_end[n:]
+        target = terminal_costates(self.game, x).reshape(-1)[self._costate_index()]
+        return lam - target
 
     def residual(self, y: ShootingUnknowns, args) -> tuple[Array, Array]:
-        """`(continuity defects (M-1, d), terminal defect (P n,))`."""
+        """`(continuity defects (M-1, a), terminal defect (m,))`."""
         x0, t0 = args
         zs = self.node_states(y, x0)
         ends = jax.vmap(self._flow, in_axes=(0, None))(zs, self.segment_duration(t0))
@@ -76,7 +100,7 @@ class MultipleShooting(eqx.Module):
         defects = ends[:-1] - zs[1:]
         c = self.terminal_residual(ends[-1])
         c_jac = jax.jacfwd(self.terminal_residual)(ends[-1])
-        n = self.game.state_dim
+        n = x0.shape[0]
         d = zs.shape[-1]
         pn = d - n
         # dz_j = S_j a + s_j with dz_0 = (0, a); dz_{j+1} = G_j dz_j + defect_j.

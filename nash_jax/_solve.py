@@ -13,7 +13,7 @@ from ._equilibria import Equilibria
 from ._game import AbstractGame
 from ._guesses import constant_control_guess
 from ._integrate import segment_trajectory, unpack
-from ._pmp import equilibrium_controls
+from ._pmp import active_components, equilibrium_controls
 from ._shooting import MultipleShooting, ShootingNewton, ShootingUnknowns, solve_shooting
 from ._x64 import enable_x64
 
@@ -53,8 +53,8 @@ class SolverOptions(eqx.Module):
         if not self.tol > 0:
             raise ValueError(f"SolverOptions: `tol` must be > 0, got {self.tol}")
 
-    def shooting(self, game: AbstractGame) -> MultipleShooting:
-        return MultipleShooting(game, self.num_segments, self.steps_per_segment)
+    def shooting(self, game: AbstractGame, active=None) -> MultipleShooting:
+        return MultipleShooting(game, self.num_segments, self.steps_per_segment, active)
 
     def newton(self) -> ShootingNewton:
         # The residual test is `atol`; ShootingNewton does not use `rtol`.
@@ -64,15 +64,23 @@ class SolverOptions(eqx.Module):
 
 
 @eqx.filter_jit
-def _initial_unknowns(game, options: SolverOptions, x0, t0, controls):
-    guess = lambda x, t, u: constant_control_guess(game, x, t, u, options.num_segments)  # noqa: E731
+def _initial_unknowns(game, options: SolverOptions, active, x0, t0, controls):
+    """Constant-control guesses, restricted to the active components."""
+    shooting = options.shooting(game, active)
+
+    def guess(x, t, u):
+        y = constant_control_guess(game, x, t, u, options.num_segments)
+        return ShootingUnknowns(
+            y.costates0[shooting._costate_index()], shooting.reduce(y.nodes)
+        )
+
     return jax.vmap(guess)(x0, t0, controls)
 
 
 @eqx.filter_jit
-def _newton_round(game, options: SolverOptions, x0, t0, y):
+def _newton_round(game, options: SolverOptions, active, x0, t0, y):
     """`options.round_iterations` Newton iterations on every lane (one compiled program)."""
-    shooting = options.shooting(game)
+    shooting = options.shooting(game, active)
 
     def lane(x, t, y_lane):
         sol = solve_shooting(shooting, y_lane, x, t, options.newton(), options.round_iterations)
@@ -87,22 +95,22 @@ def _trajectory(shooting: MultipleShooting, y: ShootingUnknowns, x0, t0, save_st
     h = shooting.segment_duration(t0)
     zs, costs = jax.vmap(
         lambda z: segment_trajectory(
-            shooting.game, z, h, shooting.steps_per_segment, save_steps
+            shooting.game, z, h, shooting.steps_per_segment, save_steps, shooting.active
         )
     )(zs0)
     defects = zs[:-1, -1] - zs0[1:]
     terminal = shooting.terminal_residual(zs[-1, -1])
     residual = jnp.maximum(jnp.max(jnp.abs(defects)), jnp.max(jnp.abs(terminal)))
     residual = jnp.where(jnp.isfinite(residual), residual, jnp.inf)
-    x_end = unpack(shooting.game, zs[-1, -1])[0]
+    x_end = zs[-1, -1, : shooting.game.state_dim]
     values = jnp.sum(costs, axis=0) + shooting.game.terminal_loss(x_end)
     return zs, values, residual
 
 
 @eqx.filter_jit
-def _evaluate(game, options: SolverOptions, x0, t0, y):
+def _evaluate(game, options: SolverOptions, active, x0, t0, y):
     """Values and residuals of every lane's final unknowns."""
-    shooting = options.shooting(game)
+    shooting = options.shooting(game, active)
 
     def lane(x, t, y_lane):
         _, values, residual = _trajectory(shooting, y_lane, x, t, save_steps=False)
@@ -112,12 +120,25 @@ def _evaluate(game, options: SolverOptions, x0, t0, y):
 
 
 @eqx.filter_jit
-def _dense(game, options: SolverOptions, x0, t0, y):
-    """States, co-states and controls at every RK4 step of the winning lanes."""
+def _dense(game, options: SolverOptions, active, x0, t0, y):
+    """The full system (all co-state entries) from a solution of the active one, and its
+    states, co-states and controls at every RK4 step.
+
+    The entries left out of the active system depend on it but not it on them, so one
+    Newton step on the full system recovers them; a few more confirm the residual."""
+    reduced = options.shooting(game, active)
     shooting = options.shooting(game)
 
     def lane(x0b, t0b, yb):
-        zs, _, res = _trajectory(shooting, yb, x0b, t0b, save_steps=True)
+        n = game.state_dim
+        d = n * (1 + game.n_players)
+        costates0 = jnp.zeros(d - n, yb.costates0.dtype)
+        costates0 = costates0.at[reduced._costate_index()].set(yb.costates0)
+        nodes = reduced.expand(yb.nodes, jnp.zeros((yb.nodes.shape[0], d), yb.nodes.dtype))
+        sol = solve_shooting(
+            shooting, ShootingUnknowns(costates0, nodes), x0b, t0b, options.newton(), 3
+        )
+        zs, _, res = _trajectory(shooting, sol.value, x0b, t0b, save_steps=True)
         # each segment's last point repeats the next segment's first; keep the final one
         z = jnp.concatenate([zs[:, :-1].reshape(-1, zs.shape[-1]), zs[-1, -1:]])
         x, lam = unpack(game, z)
@@ -156,34 +177,34 @@ def _put(tree, index, values):
     jax.tree.map(put, tree, values)
 
 
-def _run_newton(game, options, x0, t0, y, slots, progress):
+def _run_newton(game, options, active, x0, t0, y, slots, progress):
     """Continuous batching: `slots` lanes per compiled round; a lane that converges or uses
     up `max_iterations` leaves its slot, and the next pending lane takes it."""
     total = x0.shape[0]
     converged = np.zeros(total, dtype=bool)
     iterations = np.zeros(total, dtype=np.int64)
     pending = list(range(total))[::-1]
-    active = np.full(slots, -1)
+    slot_lane = np.full(slots, -1)
     finished = 0
-    while pending or np.any(active >= 0):
-        for k in np.flatnonzero(active < 0):
+    while pending or np.any(slot_lane >= 0):
+        for k in np.flatnonzero(slot_lane < 0):
             if not pending:
                 break
-            active[k] = pending.pop()
-        live = np.flatnonzero(active >= 0)
+            slot_lane[k] = pending.pop()
+        live = np.flatnonzero(slot_lane >= 0)
         # idle slots recompute a live lane; their results are dropped
-        lanes = np.where(active >= 0, active, active[live[0]])
+        lanes = np.where(slot_lane >= 0, slot_lane, slot_lane[live[0]])
         y_new, done, steps = _newton_round(
-            game, options, jnp.asarray(x0[lanes]), jnp.asarray(t0[lanes]),
+            game, options, active, jnp.asarray(x0[lanes]), jnp.asarray(t0[lanes]),
             jax.tree.map(lambda a: jnp.asarray(a[lanes]), y),
         )
         y_new, done, steps = jax.tree.map(np.asarray, (y_new, done, steps))
-        ids = active[live]
+        ids = slot_lane[live]
         _put(y, ids, _take(y_new, live))
         iterations[ids] += steps[live]
         converged[ids] = done[live]
         retire = done[live] | (iterations[ids] >= options.max_iterations)
-        active[live[retire]] = -1
+        slot_lane[live[retire]] = -1
         finished += int(np.sum(retire))
         if progress is not None:
             progress(finished, total)
@@ -271,13 +292,17 @@ def solve(
     lane_t0 = np.repeat(t0, G)
     lane_u = np.tile(guesses, (N, 1))
     slots = N * G if batch_size is None else min(batch_size, N * G)
+    active = active_components(game)
     y = _map_batches(
-        lambda a, b, c: _initial_unknowns(game, options, a, b, c), slots, lane_x0, lane_t0, lane_u
-    )
+        lambda a, b, c: _initial_unknowns(game, options, active, a, b, c),
+        slots, lane_x0, lane_t0, lane_u,
+    )  # fmt: skip
     y = jax.tree.map(np.array, y)
-    y, newton_ok, iterations = _run_newton(game, options, lane_x0, lane_t0, y, slots, progress)
+    y, newton_ok, iterations = _run_newton(
+        game, options, active, lane_x0, lane_t0, y, slots, progress
+    )
     values, residual = _map_batches(
-        lambda a, b, c: _evaluate(game, options, a, b, c), slots, lane_x0, lane_t0, y
+        lambda a, b, c: _evaluate(game, options, active, a, b, c), slots, lane_x0, lane_t0, y
     )
     ok = newton_ok & (residual < options.tol) & np.all(np.isfinite(values), axis=-1)
     values = values.reshape(N, G, -1)
@@ -288,8 +313,10 @@ def solve(
     best = np.where(converged, np.argmin(total, axis=1), np.argmin(residual, axis=1))
     y_best = _take(y, np.arange(N) * G + best)
     ts, states, costates, controls, res = _map_batches(
-        lambda a, b, c: _dense(game, options, a, b, c), min(slots, N), x0, t0, y_best
+        lambda a, b, c: _dense(game, options, active, a, b, c), min(slots, N), x0, t0, y_best
     )
+    # the full system must hold too (this also guards the active-component detection)
+    converged = converged & (res < options.tol)
     best_values = np.where(converged[:, None], values[np.arange(N), best], np.nan)
     eq = Equilibria(
         x0=x0,
