@@ -6,7 +6,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from ._game import AbstractGame
-from ._integrate import RK4, pack
+from ._integrate import RK4, integrate_fixed, pack
 from ._pmp import terminal_costates
 from ._shooting import ShootingUnknowns
 
@@ -38,20 +38,10 @@ def constant_control_guess(
     `nodes (M-1, n + P n)`.
     """
     u = jnp.clip(controls, game.control_lower, game.control_upper)
-    ts = jnp.linspace(t0, game.horizon, num_segments + 1)
-    sol = diffrax.diffeqsolve(
-        diffrax.ODETerm(lambda t, x, args: game.dynamics(x, u)),
-        RK4(),
-        t0=t0,
-        t1=game.horizon,
-        dt0=(game.horizon - t0) / (num_segments * steps_per_segment),
-        y0=x0,
-        saveat=diffrax.SaveAt(ts=ts),
-        stepsize_controller=diffrax.ConstantStepSize(),
-        max_steps=num_segments * steps_per_segment,
-        throw=False,
-    )
-    xs, x_end = sol.ys[:-1], sol.ys[-1]
+    term = diffrax.ODETerm(lambda t, x, args: game.dynamics(x, u))
+    steps = num_segments * steps_per_segment
+    xs = integrate_fixed(term, RK4(), x0, t0, game.horizon, steps, save_steps=True)
+    xs, x_end = xs[:-1:steps_per_segment], xs[-1]
     lam_end = terminal_costates(game, x_end)
 
     def costates_at(x):
