@@ -52,12 +52,13 @@ class AbstractGame(eqx.Module):
     def terminal_loss(self, x: Float[Array, " state"]) -> Float[Array, " players"]:
         """The terminal losses `g_i(x)` of all players."""
 
-    def guess_controls(self) -> Float[Array, "guesses players"]:
-        """Constant controls from which the solver starts its multi-start search.
+    def guess_controls(self) -> tuple[Float[Array, "guesses players"], ...]:
+        """Constant controls from which the solver starts Newton, in tiers: every state
+        tries the first tier; a later tier runs only for the states no earlier tier solved.
 
-        The default is every player at the centre of its box, each player alone at either
-        bound, and all players at either bound. Games override it with families that cover
-        their equilibrium types.
+        The default is one tier: every player at the centre of its box, all players at
+        either bound, and each player alone at either bound. Games override it with
+        families that cover their equilibrium types.
         """
         lo, hi = self.control_lower, self.control_upper
         mid = 0.5 * (lo + hi)
@@ -65,7 +66,7 @@ class AbstractGame(eqx.Module):
         for i in range(self.n_players):
             rows.append(mid.at[i].set(hi[i]))
             rows.append(mid.at[i].set(lo[i]))
-        return jnp.stack(rows)
+        return (jnp.stack(rows),)
 
     def initial_state_box(
         self,

@@ -181,6 +181,7 @@ def _run_newton(game, options, active, x0, t0, y, slots, progress):
     """Continuous batching: `slots` lanes per compiled round; a lane that converges or uses
     up `max_iterations` leaves its slot, and the next pending lane takes it."""
     total = x0.shape[0]
+    y = jax.tree.map(np.array, y)
     converged = np.zeros(total, dtype=bool)
     iterations = np.zeros(total, dtype=np.int64)
     pending = list(range(total))[::-1]
@@ -234,15 +235,20 @@ def _check_inputs(game: AbstractGame, x0, t0, guesses):
         raise ValueError(f"solve: `t0` must lie in [0, T) = [0, {T}), got {t0}")
     if guesses is None:
         guesses = game.guess_controls()
-    guesses = np.asarray(guesses, dtype=float)
-    if guesses.ndim != 2 or guesses.shape[1] != game.n_players or guesses.shape[0] == 0:
-        raise ValueError(
-            f"solve: `guesses` must have shape (G, {game.n_players}) with G >= 1, "
-            f"got {guesses.shape}"
-        )
-    if not np.all(np.isfinite(guesses)):
-        raise ValueError("solve: `guesses` must be finite")
-    return x0, t0, guesses
+    if not isinstance(guesses, (tuple, list)) or np.ndim(guesses[0]) == 1:
+        guesses = (guesses,)  # one array of guesses: a single tier
+    tiers = []
+    for tier in guesses:
+        tier = np.asarray(tier, dtype=float)
+        if tier.ndim != 2 or tier.shape[1] != game.n_players or tier.shape[0] == 0:
+            raise ValueError(
+                f"solve: `guesses` must have shape (G, {game.n_players}) with G >= 1 (or be "
+                f"a sequence of such tiers), got a tier of shape {tier.shape}"
+            )
+        if not np.all(np.isfinite(tier)):
+            raise ValueError("solve: `guesses` must be finite")
+        tiers.append(tier)
+    return x0, t0, tiers
 
 
 def solve(
@@ -268,8 +274,10 @@ def solve(
     - `game`: the game, e.g. `nash_jax.intersection()`.
     - `x0`: initial states `(N, n)` or one state `(n,)`.
     - `t0`: initial time(s) in `[0, T)`, a scalar or `(N,)`; the game is played on `[t0, T]`.
-    - `guesses`: constant controls `(G, P)` to start Newton from; default
-      `game.guess_controls()`.
+    - `guesses`: constant controls `(G, P)` to start Newton from, or a sequence of such
+      tiers: a later tier runs only for the states no earlier tier solved. Default
+      `game.guess_controls()`. The `guess_*` outputs index the tiers' rows in order;
+      guesses never run have `guess_iterations == 0`.
     - `options`: `SolverOptions` (segments, RK4 steps, iterations, step limit, tolerance).
     - `batch_size`: lanes (state x guess pairs) per compiled Newton round; `None` for all
       lanes at once. Lanes are continuously batched: every `round_iterations` iterations,
@@ -282,32 +290,51 @@ def solve(
     **Raises:** `ValueError` for a wrong shape, a non-finite entry, or `t0` outside `[0, T)`.
     """
     enable_x64()
-    x0, t0, guesses = _check_inputs(game, x0, t0, guesses)
+    x0, t0, tiers = _check_inputs(game, x0, t0, guesses)
     game = jax.tree.map(
         lambda a: jnp.asarray(a, dtype=jnp.float64) if eqx.is_inexact_array(a) else a, game
     )
+    guesses = np.concatenate(tiers)
     N, G = x0.shape[0], guesses.shape[0]
     # lanes: state-major, guess-minor
     lane_x0 = np.repeat(x0, G, axis=0)
     lane_t0 = np.repeat(t0, G)
     lane_u = np.tile(guesses, (N, 1))
-    slots = N * G if batch_size is None else min(batch_size, N * G)
+    # slots: enough for the first tier; later (smaller) tiers queue through them
+    slots = N * tiers[0].shape[0] if batch_size is None else min(batch_size, N * tiers[0].shape[0])
     active = active_components(game)
-    y = _map_batches(
-        lambda a, b, c: _initial_unknowns(game, options, active, a, b, c),
-        slots, lane_x0, lane_t0, lane_u,
-    )  # fmt: skip
-    y = jax.tree.map(np.array, y)
-    y, newton_ok, iterations = _run_newton(
-        game, options, active, lane_x0, lane_t0, y, slots, progress
-    )
-    values, residual = _map_batches(
-        lambda a, b, c: _evaluate(game, options, active, a, b, c), slots, lane_x0, lane_t0, y
-    )
-    ok = newton_ok & (residual < options.tol) & np.all(np.isfinite(values), axis=-1)
-    values = values.reshape(N, G, -1)
-    residual = residual.reshape(N, G)
-    ok = ok.reshape(N, G)
+    y = None
+    ok = np.zeros((N, G), dtype=bool)
+    values = np.full((N, G, game.n_players), np.nan)
+    residual = np.full((N, G), np.inf)
+    iterations = np.zeros((N, G), dtype=np.int64)
+    first = 0
+    for tier in tiers:
+        cols = np.arange(first, first + tier.shape[0])
+        first += tier.shape[0]
+        todo = np.flatnonzero(~ok.any(axis=1))  # states no earlier tier solved
+        if todo.size == 0:
+            break
+        lanes = (todo[:, None] * G + cols[None, :]).reshape(-1)
+        args = (lane_x0[lanes], lane_t0[lanes])
+        y_tier = _map_batches(
+            lambda a, b, c: _initial_unknowns(game, options, active, a, b, c),
+            slots, *args, lane_u[lanes],
+        )  # fmt: skip
+        y_tier, newton_ok, its = _run_newton(
+            game, options, active, *args, y_tier, slots, progress
+        )
+        v, r = _map_batches(
+            lambda a, b, c: _evaluate(game, options, active, a, b, c), slots, *args, y_tier
+        )
+        if y is None:
+            y = jax.tree.map(lambda a: np.zeros((N * G, *a.shape[1:]), a.dtype), y_tier)
+        _put(y, lanes, y_tier)
+        rows, c = np.divmod(lanes, G)
+        values[rows, c] = v
+        residual[rows, c] = r
+        iterations[rows, c] = its
+        ok[rows, c] = newton_ok & (r < options.tol) & np.all(np.isfinite(v), axis=-1)
     total = np.where(ok, values.sum(-1), np.inf)
     converged = ok.any(axis=1)
     best = np.where(converged, np.argmin(total, axis=1), np.argmin(residual, axis=1))
@@ -332,6 +359,6 @@ def solve(
         guess_values=np.where(ok[..., None], values, np.nan),
         guess_converged=ok,
         guess_residual=residual,
-        guess_iterations=iterations.reshape(N, G),
+        guess_iterations=iterations,
     )
     return jax.tree.map(jnp.asarray, eq)

@@ -68,19 +68,25 @@ class IntersectionGame(AbstractGame):
         return self.R / 2 - self.W / 2, self.R / 2 + self.W / 2 + self.L
 
     def guess_controls(self):
+        dtype = self.horizon.dtype
         if self.n_players == 2:
-            # SPEC.md's seven constant-acceleration guesses: both cruise, one player
-            # passes first (mild and hard), both speed up, both slow down.
-            return jnp.asarray(
-                [(0, 0), (5, -5), (-5, 5), (10, -5), (-5, 10), (5, 5), (-5, -5)],
-                dtype=self.horizon.dtype,
-            )
-        # Every player cruises, or one player goes first while the others brake.
-        rows = [jnp.zeros(self.n_players)]
-        for i in range(self.n_players):
-            rows.append(jnp.full(self.n_players, -5.0).at[i].set(5.0))
-            rows.append(jnp.full(self.n_players, 5.0).at[i].set(-5.0))
-        return jnp.clip(jnp.stack(rows), self.control_lower, self.control_upper)
+            # SPEC.md's seven constant-acceleration guesses, in two tiers. "Player 1 goes
+            # first" and "player 2 goes first" found the lowest-cost equilibrium of all
+            # seven on 128 of 128 Latin-hypercube states of X0 (docs/SOLVER.md); the other
+            # five (both cruise, hard pass, both speed up or slow down) run only for the
+            # states where neither of those converged.
+            first = jnp.asarray([(5, -5), (-5, 5)], dtype=dtype)
+            rest = jnp.asarray([(0, 0), (10, -5), (-5, 10), (5, 5), (-5, -5)], dtype=dtype)
+            return first, rest
+        # One player goes first while the others brake, for each player; then everyone
+        # cruises, or one player brakes while the others speed up.
+        P = self.n_players
+        first = jnp.stack([jnp.full(P, -5.0).at[i].set(5.0) for i in range(P)])
+        rest = jnp.stack(
+            [jnp.zeros(P)] + [jnp.full(P, 5.0).at[i].set(-5.0) for i in range(P)]
+        )
+        clip = lambda u: jnp.clip(u, self.control_lower, self.control_upper).astype(dtype)  # noqa: E731
+        return clip(first), clip(rest)
 
     def initial_state_box(self):
         lo = jnp.tile(jnp.asarray([15.0, 18.0]), self.n_players)

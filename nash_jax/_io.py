@@ -1,0 +1,194 @@
+"""Saving and loading `Equilibria` as `.npz` files with JSON metadata.
+
+A file holds one array per `Equilibria` field (same names), the guesses the solver started
+from (`guesses`), and one JSON string `metadata` with the format tag, the package version,
+the game's class and parameters, the solver options, the seed and anything else the caller
+adds. Writes are atomic: the data go to a temporary file in the target's directory, which
+then replaces the target (`os.replace`), so a crash never leaves a half-written file.
+"""
+
+import dataclasses
+import datetime
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ._equilibria import Equilibria
+from ._game import AbstractGame
+
+FORMAT = "nash_jax.equilibria/1"
+"""The `format` tag in the metadata of every file `save_equilibria` writes."""
+
+FIELDS: tuple[str, ...] = tuple(f.name for f in dataclasses.fields(Equilibria))
+"""The `Equilibria` fields stored, in order."""
+
+
+def _jsonable(value: Any) -> Any:
+    """Arrays and numpy scalars as (nested) lists and Python numbers, for `json.dumps`."""
+    if isinstance(value, (str, bool, int, float)) or value is None:
+        return value
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (tuple, list)):
+        return [_jsonable(v) for v in value]
+    try:
+        return np.asarray(value).tolist()
+    except Exception:  # noqa: BLE001 - anything else is stored by name
+        return repr(value)
+
+
+def game_metadata(game: AbstractGame) -> dict[str, Any]:
+    """The game's class, parameters (every dataclass field) and, where defined, its
+    collision zone and initial-state box, as plain JSON values.
+
+    **Arguments:**
+    - `game`: the game that was solved.
+
+    **Returns:** a dict with keys `class`, `params` and, if the game has them,
+    `collision_zone` (`[lo, hi]`) and `initial_state_box` (`[lo, hi]`).
+    """
+    params = {f.name: _jsonable(getattr(game, f.name)) for f in dataclasses.fields(game)}
+    out: dict[str, Any] = {"class": type(game).__name__, "params": params}
+    if hasattr(game, "collision_zone"):
+        out["collision_zone"] = [float(np.asarray(a)) for a in game.collision_zone()]
+    box = game.initial_state_box()
+    if box is not None:
+        out["initial_state_box"] = _jsonable(box)
+    return out
+
+
+def options_metadata(options: Any) -> dict[str, Any]:
+    """`SolverOptions` (any dataclass) as a plain dict of its fields."""
+    return {f.name: _jsonable(getattr(options, f.name)) for f in dataclasses.fields(options)}
+
+
+def save_equilibria(
+    path: str | os.PathLike,
+    eq: Equilibria,
+    game: AbstractGame,
+    options: Any,
+    seed: int | None,
+    *,
+    guesses: Any = None,
+    extra: dict[str, Any] | None = None,
+) -> Path:
+    """Write `eq` and its provenance to an `.npz` file, atomically.
+
+    **Arguments:**
+    - `path`: target file (parent directories are created); written as given, so name
+      it `*.npz`.
+    - `eq`: the `Equilibria` returned by `nash_jax.solve`.
+    - `game`: the game that was solved (its parameters go into the metadata).
+    - `options`: the `SolverOptions` used.
+    - `seed`: the seed of the initial states, or `None`.
+    - `guesses`: the `(G, P)` guesses used; default all tiers of `game.guess_controls()`.
+    - `extra`: more JSON-serialisable metadata (e.g. wall time, command line).
+
+    **Returns:** the path written.
+    """
+    from . import __version__
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if guesses is None:
+        guesses = np.concatenate([np.asarray(t) for t in game.guess_controls()])
+    arrays = {name: np.asarray(getattr(eq, name)) for name in FIELDS}
+    arrays["guesses"] = np.asarray(guesses, dtype=float)
+    metadata = {
+        "format": FORMAT,
+        "nash_jax_version": __version__,
+        "created_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(),
+        "seed": seed,
+        "game": game_metadata(game),
+        "solver_options": options_metadata(options),
+        **_jsonable(extra or {}),
+    }
+    arrays["metadata"] = np.asarray(json.dumps(metadata))
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez(f, **arrays)
+            f.flush()
+            os.fsync(f.fileno())
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes it 0600; give it a normal file's mode
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def load_equilibria(path: str | os.PathLike) -> tuple[Equilibria, dict[str, Any]]:
+    """Read a file written by `save_equilibria`.
+
+    **Arguments:**
+    - `path`: the `.npz` file.
+
+    **Returns:** `(eq, metadata)`: an `Equilibria` of numpy arrays and the metadata dict
+    (with the saved guesses under `metadata["guesses"]`).
+
+    **Raises:** `FileNotFoundError` if there is no such file; `ValueError` if it is not
+    an equilibria file (no metadata, wrong format tag, or a missing field).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no such file: {path}")
+    try:
+        data = np.load(path, allow_pickle=False)
+    except Exception as e:  # noqa: BLE001 - np.load raises several types for a bad file
+        raise ValueError(f"{path} is not an .npz file: {e}") from None
+    with data:
+        if "metadata" not in data.files:
+            raise ValueError(f"{path} has no `metadata` entry: not written by nash-jax solve")
+        metadata = json.loads(str(data["metadata"]))
+        if metadata.get("format") != FORMAT:
+            raise ValueError(
+                f"{path}: unknown format {metadata.get('format')!r}, expected {FORMAT!r}"
+            )
+        missing = [name for name in FIELDS if name not in data.files]
+        if missing:
+            raise ValueError(f"{path} lacks the Equilibria field(s) {missing}")
+        eq = Equilibria(**{name: data[name] for name in FIELDS})
+        if "guesses" in data.files:
+            metadata["guesses"] = data["guesses"].tolist()
+    return eq, metadata
+
+
+def collision_zone_from_metadata(metadata: dict[str, Any]) -> tuple[float, float]:
+    """The collision zone `(lo, hi)` of the saved game.
+
+    For an `IntersectionGame` the game is rebuilt from its saved parameters
+    (`nash_jax.intersection(...)`) and asked for `collision_zone()`; for another class the
+    zone stored at save time is used.
+
+    **Arguments:**
+    - `metadata`: the metadata returned by `load_equilibria`.
+
+    **Returns:** `(lo, hi)` as floats.
+
+    **Raises:** `ValueError` if the metadata has neither.
+    """
+    game = metadata.get("game", {})
+    params = game.get("params", {})
+    if game.get("class") == "IntersectionGame":
+        from .games._intersection import intersection
+
+        rebuilt = intersection(
+            int(params["n_players"]),
+            R=params["R"], L=params["L"], W=params["W"], b=params["b"],
+            gamma=params["gamma"], theta=params["theta"], alpha=params["alpha"],
+            vbar=params["vbar"], T=params["horizon"], u_min=params["control_lower"],
+            u_max=params["control_upper"],
+        )  # fmt: skip
+        lo, hi = rebuilt.collision_zone()
+        return float(lo), float(hi)
+    if "collision_zone" in game:
+        lo, hi = game["collision_zone"]
+        return float(lo), float(hi)
+    raise ValueError("the metadata holds no game parameters from which to get a collision zone")

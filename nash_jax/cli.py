@@ -1,0 +1,253 @@
+"""The `nash-jax` command line: `solve` a batch of intersection games, `plot` the result.
+
+    nash-jax solve --n 100 --seed 0 --out eq.npz [--t0 0.0] [--batch-size 512]
+    nash-jax plot eq.npz [--out fig.png] [--color-by first|guess]
+
+`main(argv)` returns the exit code: 0 on success, 2 for bad input (a clear message on
+stderr). Failed (unconverged) states are data, not errors: `solve` lists every one of them
+and still exits 0.
+"""
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+EXIT_OK = 0
+EXIT_USAGE = 2
+
+
+class _UsageError(Exception):
+    """Bad input found after parsing; reported as `nash-jax: error: ...`, exit code 2."""
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def _finite_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not np.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be finite, got {text!r}")
+    return value
+
+
+def _parser() -> argparse.ArgumentParser:
+    from . import __version__
+
+    parser = argparse.ArgumentParser(
+        prog="nash-jax",
+        description="Open-loop Nash equilibria of the two-player uncontrolled-intersection "
+        "game of the paper's case study, solved in batches with JAX.",
+    )
+    parser.add_argument("--version", action="version", version=f"nash_jax {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="{solve,plot}")
+
+    s = sub.add_parser(
+        "solve",
+        help="solve N Latin-hypercube initial states of X0 and save the equilibria",
+        description="Draw N Latin-hypercube initial states from X0 (d_i in [15, 20] m, "
+        "v_i in [18, 25] m/s), solve each game with nash_jax.solve from the default 7 "
+        "guesses, and write the equilibria to an .npz file.",
+    )
+    s.add_argument("--n", type=_positive_int, required=True, help="number of initial states")
+    s.add_argument("--seed", type=int, default=0, help="Latin-hypercube seed (default 0)")
+    s.add_argument("--out", type=Path, required=True, help="output .npz file")
+    s.add_argument("--t0", type=_finite_float, default=0.0,
+                   help="initial time in [0, T) (default 0.0)")  # fmt: skip
+    s.add_argument("--batch-size", type=_positive_int, default=512,
+                   help="`batch_size` of nash_jax.solve: the size of one compiled batch "
+                   "(default 512)")  # fmt: skip
+    s.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+    p = sub.add_parser(
+        "plot",
+        help="draw saved trajectories in the (d1, d2) plane with the collision zone",
+        description="Draw the converged trajectories of an .npz written by `nash-jax "
+        "solve` in the (d1, d2) plane, with the collision zone as a grey square "
+        "(the paper's Fig. 2a).",
+    )
+    p.add_argument("path", type=Path, help=".npz file written by `nash-jax solve`")
+    p.add_argument("--out", type=Path, default=None,
+                   help="output PNG (default: the .npz path with .png)")  # fmt: skip
+    p.add_argument("--color-by", choices=("first", "guess"), default="first",
+                   help="colour by which player clears the zone first (default) or by "
+                   "the winning initial guess")  # fmt: skip
+    return parser
+
+
+class _Progress:
+    """`progress(done, total)` callback for `nash_jax.solve`, shown as a tqdm bar in states
+    (solved, rate, ETA), plus the time to the first report, which includes the JIT compile.
+
+    `solve` reports in its own units (lanes, i.e. state x guess pairs, or states); the bar
+    shows the fraction `done / total` of the `n_states` states.
+    """
+
+    def __init__(self, n_states: int, enabled: bool):
+        from tqdm.auto import tqdm
+
+        self.n_states = n_states
+        self.start = time.perf_counter()
+        self.report_seconds: list[float] = []  # since `start`, at each report
+        self.states = 0  # states shown as done (tqdm keeps no count while disabled)
+        self.bar = tqdm(total=n_states, unit="state", desc="solve", disable=not enabled,
+                        file=sys.stderr, dynamic_ncols=True)  # fmt: skip
+
+    @property
+    def first_seconds(self) -> float | None:
+        """Seconds from the start to the first report (compile + first round), if any."""
+        return self.report_seconds[0] if self.report_seconds else None
+
+    def __call__(self, done: int, total: int) -> None:
+        self.report_seconds.append(time.perf_counter() - self.start)
+        if len(self.report_seconds) == 1:
+            self.bar.write(
+                f"first progress report after {self.report_seconds[0]:.1f} s "
+                "(includes JIT compilation)",
+                file=sys.stderr,
+            )
+        states = self.n_states if total <= 0 else min(self.n_states, self.n_states * done // total)
+        self._advance(states)
+
+    def _advance(self, states: int) -> None:
+        if states > self.states:
+            self.bar.update(states - self.states)
+            self.states = states
+
+    def finish(self) -> None:
+        """Fill the bar: `solve` has returned all states."""
+        self._advance(self.n_states)
+
+    def close(self) -> None:
+        self.bar.close()
+
+
+def _solve(args: argparse.Namespace) -> int:
+    import nash_jax
+
+    if args.out.suffix != ".npz":
+        raise _UsageError(f"--out must name an .npz file, got {str(args.out)!r}")
+    if args.out.exists() and args.out.is_dir():
+        raise _UsageError(f"--out {str(args.out)!r} is a directory")
+    game = nash_jax.intersection()
+    T = float(game.horizon)
+    if not 0.0 <= args.t0 < T:
+        raise _UsageError(f"--t0 must lie in [0, T) = [0, {T:g}), got {args.t0:g}")
+    options = nash_jax.SolverOptions()
+    guesses = np.concatenate([np.asarray(t) for t in game.guess_controls()])
+    x0 = nash_jax.latin_hypercube(game, args.n, seed=args.seed)
+    print(
+        f"nash-jax solve: {args.n} Latin-hypercube states of X0 (seed {args.seed}), "
+        f"t0 = {args.t0:g}, {guesses.shape[0]} guesses, batch_size {args.batch_size}",
+        file=sys.stderr,
+    )
+
+    progress = _Progress(args.n, enabled=not args.no_progress)
+    try:
+        eq = nash_jax.solve(game, x0, args.t0, guesses=guesses, options=options,
+                            batch_size=args.batch_size, progress=progress)  # fmt: skip
+        progress.finish()
+    finally:
+        progress.close()
+    wall = time.perf_counter() - progress.start
+
+    from ._io import save_equilibria
+
+    extra = {
+        "n": args.n,
+        "t0": args.t0,
+        "batch_size": args.batch_size,
+        "wall_time_s": wall,
+        "first_report_s": progress.first_seconds,
+        "command": ["nash-jax", *args.argv],
+    }
+    save_equilibria(args.out, eq, game, options, args.seed, guesses=guesses, extra=extra)
+    _print_summary(eq, wall, progress.first_seconds, args.out)
+    return EXIT_OK
+
+
+def _print_summary(eq, wall: float, first: float | None, out: Path) -> None:
+    converged = np.asarray(eq.converged, dtype=bool)
+    x0 = np.asarray(eq.x0)
+    total = np.asarray(eq.values).sum(axis=1)
+    n, n_ok = converged.size, int(converged.sum())
+    print(f"converged: {n_ok} / {n}")
+    print(f"failures:  {n - n_ok}")
+    for k in np.flatnonzero(~converged):
+        state = ", ".join(f"{a:.4f}" for a in x0[k])
+        print(f"  state {k}: x0 = ({state}), residual {float(eq.residual[k]):.2e}")
+    if n_ok:
+        print(f"mean V1+V2 over converged states: {float(total[converged].mean()):.4f}")
+    else:
+        print("mean V1+V2 over converged states: n/a (none converged)")
+    line = f"wall time: {wall:.1f} s ({n / wall:.2f} states/s including compilation"
+    if first is not None:
+        line += f"; first progress report after {first:.1f} s"
+    print(line + ")")
+    print(f"wrote {out}")
+
+
+def _plot(args: argparse.Namespace) -> int:
+    from ._io import collision_zone_from_metadata, load_equilibria
+    from ._plot import plot_trajectories
+
+    try:
+        eq, metadata = load_equilibria(args.path)
+    except (FileNotFoundError, ValueError, json.JSONDecodeError) as e:
+        raise _UsageError(str(e)) from None
+    out = args.out if args.out is not None else args.path.with_suffix(".png")
+    if out.suffix.lower() != ".png":
+        raise _UsageError(f"--out must name a .png file, got {str(out)!r}")
+    zone = collision_zone_from_metadata(metadata)
+    try:
+        plot_trajectories(eq, zone, out, color_by=args.color_by,
+                          guesses=metadata.get("guesses"))  # fmt: skip
+    except ValueError as e:
+        raise _UsageError(f"{args.path}: {e}") from None
+    converged = np.asarray(eq.converged, dtype=bool)
+    print(f"drew {int(converged.sum())} of {converged.size} trajectories "
+          f"({int((~converged).sum())} unconverged excluded); collision zone "
+          f"[{zone[0]:g}, {zone[1]:g}]^2; wrote {out}")  # fmt: skip
+    return EXIT_OK
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the `nash-jax` command line.
+
+    **Arguments:**
+    - `argv`: the arguments after the program name; default `sys.argv[1:]`.
+
+    **Returns:** the exit code: 0 on success, 2 for bad input.
+    """
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = _parser()
+    try:
+        args = parser.parse_args(argv)
+        args.argv = argv
+    except SystemExit as e:  # argparse has printed usage and the error (or --help)
+        return int(e.code) if isinstance(e.code, int) else EXIT_USAGE
+    try:
+        if args.command == "solve":
+            return _solve(args)
+        return _plot(args)
+    except _UsageError as e:
+        print(f"nash-jax {args.command}: error: {e}", file=sys.stderr)
+        return EXIT_USAGE
+
+
+if __name__ == "__main__":
+    sys.exit(main())
