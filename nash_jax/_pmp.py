@@ -92,7 +92,12 @@ def costate_dynamics(
 
     **Returns:** `(P, n)`.
     """
-    return -jax.jacfwd(hamiltonians, argnums=1)(game, x, costates, u)
+    # One reverse pass per player (vmapped): under the shooting's outer forward-mode
+    # Jacobian this is 3x cheaper than a forward-mode jacobian over the state entries.
+    def grad_h(i):
+        return jax.grad(lambda y: hamiltonians(game, y, costates, u)[i])(x)
+
+    return -jax.vmap(grad_h)(jnp.arange(game.n_players))
 
 
 def terminal_costates(
