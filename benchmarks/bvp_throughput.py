@@ -46,7 +46,13 @@ import jax  # noqa: E402  (after nash_jax on purpose)
 REL_TIE = 1e-3
 """Two values of `V_1 + V_2` within this relative distance are the same equilibrium."""
 
-GUESS_SETS = {"default7": ref.DEFAULT_GUESSES_7, "rich12": ref.RICH_GUESSES}
+GUESS_SETS = {
+    # nash_jax's default: SPEC.md's seven guesses in the game's two tiers (the second tier
+    # only for states where no guess of the first converged); scipy runs the same tiers.
+    "tiered": None,
+    "default7": ref.DEFAULT_GUESSES_7,
+    "rich12": ref.RICH_GUESSES,
+}
 
 
 def _args(argv: list[str] | None) -> argparse.Namespace:
@@ -59,8 +65,8 @@ def _args(argv: list[str] | None) -> argparse.Namespace:
                    help="first states also solved by scipy (16)")  # fmt: skip
     p.add_argument("--scipy-processes", type=int, default=2,
                    help="scipy worker processes (2)")  # fmt: skip
-    p.add_argument("--guesses", choices=sorted(GUESS_SETS), default="default7",
-                   help="initial guesses of both solvers (default7)")  # fmt: skip
+    p.add_argument("--guesses", choices=sorted(GUESS_SETS), default="tiered",
+                   help="initial guesses of both solvers (tiered: the game's default)")  # fmt: skip
     p.add_argument("--scipy-rich", action="store_true",
                    help="also solve the subsample with scipy from the 12 RICH_GUESSES")  # fmt: skip
     p.add_argument("--scipy-tol", type=float, default=1e-3, help="solve_bvp tol (1e-3)")
@@ -157,9 +163,33 @@ def _time_nash_jax(game, X, guesses, options, batch_size) -> dict[str, Any]:
     }
 
 
+def _solve_scipy_tiered(X, params, tiers, tol, processes):
+    """scipy on the same guess tiers as nash_jax: a tier runs only for the states that no
+    earlier tier solved. Returns a `BatchResult`-like object over all tiers' guesses."""
+    res = ref.solve_states(X, 0.0, params, guesses=tiers[0], tol=tol, processes=processes)
+    values, converged, best = res.values.copy(), res.converged.copy(), res.best_guess.copy()
+    seconds, offset = res.seconds.copy(), len(tiers[0])
+    for tier in tiers[1:]:
+        todo = np.flatnonzero(~converged)
+        if todo.size:
+            more = ref.solve_states(X[todo], 0.0, params, guesses=tier, tol=tol,
+                                    processes=processes)  # fmt: skip
+            values[todo], converged[todo] = more.values, more.converged
+            best[todo] = np.where(more.converged, more.best_guess + offset, -1)
+            seconds[todo] += more.seconds
+        offset += len(tier)
+    return dataclasses.make_dataclass(
+        "Tiered", ["values", "converged", "best_guess", "seconds"]
+    )(values, converged, best, seconds)
+
+
 def _time_scipy(X, params, guesses, tol, processes) -> dict[str, Any]:
     t = time.perf_counter()
-    res = ref.solve_states(X, 0.0, params, guesses=guesses, tol=tol, processes=processes)
+    if isinstance(guesses, tuple):  # tiers
+        res = _solve_scipy_tiered(X, params, guesses, tol, processes)
+        guesses = [g for tier in guesses for g in tier]
+    else:
+        res = ref.solve_states(X, 0.0, params, guesses=guesses, tol=tol, processes=processes)
     wall = time.perf_counter() - t
     return {
         "processes": processes,
@@ -253,6 +283,13 @@ def main(argv: list[str] | None = None) -> int:
     game = nash_jax.intersection()
     options = nash_jax.SolverOptions()
     guesses = GUESS_SETS[args.guesses]
+    if guesses is None:
+        guesses = tuple([tuple(map(float, g)) for g in np.asarray(t)] for t in game.guess_controls())
+        nj_guesses = None
+        n_guesses = sum(len(t) for t in guesses)
+    else:
+        nj_guesses = np.asarray(guesses, float)
+        n_guesses = len(guesses)
     X = nash_jax.latin_hypercube(game, args.n, seed=args.seed)
     sub = X[: args.scipy_n]
     params = _scipy_params(game)
@@ -260,16 +297,16 @@ def main(argv: list[str] | None = None) -> int:
     source = _source_fingerprint()  # before solving: the code that is about to be measured
     started = datetime.datetime.now(datetime.timezone.utc).isoformat()
 
-    print(f"nash_jax: {args.n} states, {len(guesses)} guesses ({args.guesses}), "
+    print(f"nash_jax: {args.n} states, {n_guesses} guesses ({args.guesses}), "
           f"{machine['jax_backend']} {machine['jax_devices']}", flush=True)  # fmt: skip
-    nj = _time_nash_jax(game, X, np.asarray(guesses, float), options, args.batch_size)
+    nj = _time_nash_jax(game, X, nj_guesses, options, args.batch_size)
     print(f"  compile {nj['compile_seconds']:.1f} s, {nj['states_per_second']:.3f} states/s, "
           f"success {nj['success_rate']:.1%}", flush=True)  # fmt: skip
 
     sp = rich = None
     result: dict[str, Any] = {}
     if args.scipy_n:
-        print(f"scipy solve_bvp: {args.scipy_n} states, {len(guesses)} guesses, "
+        print(f"scipy solve_bvp: {args.scipy_n} states, {n_guesses} guesses, "
               f"{args.scipy_processes} processes", flush=True)  # fmt: skip
         sp = _time_scipy(sub, params, guesses, args.scipy_tol, args.scipy_processes)
         print(f"  {sp['states_per_second']:.3f} states/s, success {sp['success_rate']:.1%}",
