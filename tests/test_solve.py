@@ -1,0 +1,579 @@
+"""`nash_jax.solve` on the intersection game: bookkeeping, the Pontryagin conditions of the
+returned solutions re-checked independently, symmetry, time consistency, the no-interaction
+limit against the closed form, agreement with scipy's `solve_bvp` (`_scipy_reference`),
+shapes/batching, and input validation.
+
+Cost control: every distinct (lane batch, number of guesses, options) compiles a set of
+programs (20-40 s here), so the module solves few batches and shares them through module
+fixtures. `batch_size` counts lanes (state x guess pairs) per compiled Newton round.
+
+- `main`: the default game, the 7 states of `STATES` (per-sample t0) x the first guess
+  tier (2 guesses; the other 5 run only for unsolved states) in rounds of `BATCH` = 4 lanes
+  (padded; the dense pass runs 4 + 3 padded states);
+- `restart`: one state `(n,)` at t0 = 1 (reuses `main`'s programs but the dense pass);
+- `far`: the R = 1000 game (no interaction, converges in a few Newton steps) with
+  `batch_size=BATCH` (reuses `main`'s programs) and `None` (one more set);
+- `one_iteration`: one Newton iteration per guess, 3 guesses, the default and the R = 1000
+  game (one more set);
+- `one_iteration_five_per_round`: `max_iterations=1` with the default 5 iterations per
+  round, R = 1000 game (one more set; shows a package bug).
+
+The default guesses come in tiers (`game.guess_controls()`): the second tier runs only for
+states the first did not solve; the `guess_*` outputs index all tiers' rows in order.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+
+import jax
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+import nash_jax
+from nash_jax import _scipy_reference as sr
+
+OPTIONS = nash_jax.SolverOptions()  # the defaults, shared so programs are reused
+TOL = OPTIONS.tol
+BATCH = 4  # lanes per Newton round; N = 7 states is not a multiple of it either
+T = 3.0
+K = OPTIONS.num_segments * OPTIONS.steps_per_segment + 1  # every RK4 step on [t0, T]
+G = 7  # the game's default guesses (SPEC's seven, over all tiers)
+
+# (d1, v1, d2, v2) in SPEC's X0 = [15, 20] x [18, 25] per player.
+STATES = np.array(
+    [
+        (15.0, 25.0, 20.0, 18.0),  # 0: interaction; source of the t0 = 1 restart
+        (20.0, 18.0, 15.0, 25.0),  # 1: state 0 with the players swapped
+        (19.5, 23.5, 15.5, 18.5),  # 2: mild interaction
+        (15.5, 18.5, 19.5, 23.5),  # 3: state 2 swapped
+        (18.0, 19.0, 17.0, 24.0),  # 4: interaction
+        (16.0, 22.0, 19.0, 21.0),  # 5: played from t0 = 1 (remaining horizon 2 s)
+        (17.5, 20.0, 17.5, 20.0),  # 6: symmetric: two mirrored equilibria of equal sum
+    ]
+)
+T0 = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0])
+SWAPS = [(0, 1), (2, 3)]
+SCIPY_STATES = [0, 2, 4, 5, 6]  # compared against solve_bvp
+SWAP_STATE = [2, 3, 0, 1]  # (d1, v1, d2, v2) -> (d2, v2, d1, v1)
+
+
+def _numpy(eq: nash_jax.Equilibria) -> nash_jax.Equilibria:
+    return jax.tree.map(np.asarray, eq)
+
+
+def _bvp_y(eq, n):
+    """State n's solution as the oracle's (12, K) array y = (x, lambda_1, lambda_2)."""
+    return np.concatenate([eq.states[n], eq.costates[n].reshape(eq.ts.shape[1], -1)], axis=1).T
+
+
+def _tiers(guesses):
+    """`guess_controls()` as a tuple of (G_k, P) tiers (a single array is one tier)."""
+    return tuple(guesses) if isinstance(guesses, (tuple, list)) else (guesses,)
+
+
+def _swap_costates(lam):
+    """(..., P, n) co-states of the swapped game: rows and joint-state entries swapped."""
+    return lam[..., ::-1, :][..., SWAP_STATE]
+
+
+# ---------------------------------------------------------------------------------------
+# Fixtures (each solves once per module)
+# ---------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def game() -> nash_jax.IntersectionGame:
+    return nash_jax.intersection()
+
+
+@pytest.fixture(scope="module")
+def main(game):
+    """The default game on STATES / T0 in padded lane batches of 4; records `progress`."""
+    calls = []
+    eq = nash_jax.solve(
+        game, STATES, T0, options=OPTIONS, batch_size=BATCH, progress=lambda d, n: calls.append((d, n))
+    )
+    return _numpy(eq), calls
+
+
+@pytest.fixture(scope="module")
+def eq(main) -> nash_jax.Equilibria:
+    return main[0]
+
+
+@pytest.fixture(scope="module")
+def scipy_ref():
+    """solve_bvp from the same 7 guesses (max_nodes 1000: ~1-2 s per state)."""
+    return {
+        n: sr.solve_state(STATES[n], t0=float(T0[n]), guesses=sr.DEFAULT_GUESSES_7, max_nodes=1000)
+        for n in SCIPY_STATES
+    }
+
+
+K_ONE = (K - 1) // 3  # grid index of t = 1 on [0, 3]
+
+
+@pytest.fixture(scope="module")
+def restart(game, eq):
+    """State 0's t0 = 0 equilibrium at t = 1, restarted as a game on [1, 3], given as (n,)."""
+    assert (K - 1) % 3 == 0 and eq.ts[0, K_ONE] == pytest.approx(1.0, abs=1e-12)
+    x1 = eq.states[0, K_ONE]
+    return x1, _numpy(nash_jax.solve(game, x1, 1.0, options=OPTIONS, batch_size=BATCH))
+
+
+@pytest.fixture(scope="module")
+def reintegrated(eq):
+    """Each output step re-integrated by the oracle: from every grid point y_k, the PMP
+    system `_scipy_reference.fun` with the running losses appended, over one step, with
+    DOP853 (rtol 1e-12). Per state: the step costs int_{t_k}^{t_k+1} l_i dt, (2, K-1)."""
+    out = {}
+    for n in range(len(STATES)):
+        y = _bvp_y(eq, n)
+        m = y.shape[1] - 1
+        h = eq.ts[n, 1] - eq.ts[n, 0]
+
+        def rhs(t, z, m=m):
+            Y = z.reshape(14, m)
+            return np.concatenate([sr.fun(t, Y[:12]), sr.running_cost(Y[:12])]).ravel()
+
+        z0 = np.concatenate([y[:, :-1], np.zeros((2, m))]).ravel()
+        sol = solve_ivp(rhs, (0.0, h), z0, method="DOP853", rtol=1e-12, atol=1e-12)
+        out[n] = sol.y[:, -1].reshape(14, m)[12:]
+    return out
+
+
+FAR_PARAMS = sr.IntersectionParams(R=1000.0)
+
+
+@pytest.fixture(scope="module")
+def far():
+    """R = 1000: the box sits near d = 500 m, out of reach, so phi ~ exp(-2000) = 0."""
+    g = nash_jax.intersection(R=1000.0)
+    return {
+        bs: _numpy(nash_jax.solve(g, STATES, T0, options=OPTIONS, batch_size=bs))
+        for bs in (BATCH, None)
+    }
+
+
+NO_CONV_GUESSES = np.array([(5.0, -5.0), (-5.0, 5.0), (0.0, 0.0)])
+ONE_ITERATION = nash_jax.SolverOptions(max_iterations=1, round_iterations=1)
+
+
+@pytest.fixture(scope="module")
+def one_iteration(game):
+    """State 0 with a single Newton iteration per guess (3 custom guesses), in the default
+    game (where one step cannot solve it) and the R = 1000 game (where the LQ system is
+    linear: a step from a guess whose clip set is right lands on the solution)."""
+    far_game = nash_jax.intersection(R=1000.0)
+    return {
+        name: _numpy(
+            nash_jax.solve(g, STATES[0], guesses=NO_CONV_GUESSES, options=ONE_ITERATION, batch_size=BATCH)
+        )
+        for name, g in (("default", game), ("far", far_game))
+    }
+
+
+FIVE_PER_ROUND = nash_jax.SolverOptions(max_iterations=1)  # round_iterations=5 by default
+
+
+@pytest.fixture(scope="module")
+def one_iteration_five_per_round():
+    far_game = nash_jax.intersection(R=1000.0)
+    return _numpy(
+        nash_jax.solve(far_game, STATES[0], guesses=NO_CONV_GUESSES, options=FIVE_PER_ROUND, batch_size=BATCH)
+    )
+
+
+# ---------------------------------------------------------------------------------------
+# Bookkeeping of the main batch
+# ---------------------------------------------------------------------------------------
+
+
+def test_main_batch_shapes_dtypes_and_echoed_inputs(main) -> None:
+    """Every Equilibria field has its documented shape (N=7, K=301, G=7, P=2, n=4) and
+    dtype; x0/t0 echo the inputs; `progress(lanes_done, lanes_total)` counts the lanes of
+    each guess tier that runs (the first: 7 states x its guesses) up to their total."""
+    eq, calls = main
+    N = len(STATES)
+    shapes = dict(
+        x0=(N, 4), t0=(N,), values=(N, 2), converged=(N,), residual=(N,), guess=(N,), ts=(N, K),
+        states=(N, K, 4), costates=(N, K, 2, 4), controls=(N, K, 2), guess_values=(N, G, 2),
+        guess_converged=(N, G), guess_residual=(N, G), guess_iterations=(N, G),
+    )  # fmt: skip
+    for name, shape in shapes.items():
+        assert getattr(eq, name).shape == shape, name
+    for name in ("x0", "t0", "values", "residual", "ts", "states", "costates", "controls", "guess_values"):
+        assert getattr(eq, name).dtype == np.float64, name
+    assert eq.converged.dtype == bool and eq.guess_converged.dtype == bool
+    assert np.issubdtype(eq.guess.dtype, np.integer) and np.issubdtype(eq.guess_iterations.dtype, np.integer)
+    np.testing.assert_array_equal(eq.x0, STATES)
+    np.testing.assert_array_equal(eq.t0, T0)
+    first_tier = len(_tiers(nash_jax.intersection().guess_controls())[0])
+    assert calls and calls[0][1] == N * first_tier
+    assert all(0 <= d <= total for d, total in calls)
+    assert calls[-1][0] == calls[-1][1]
+    tier_one = [d for d, total in calls if total == N * first_tier]
+    assert tier_one == sorted(tier_one) and tier_one[-1] == N * first_tier
+
+
+def test_every_state_converges_with_the_best_sum_selected(eq) -> None:
+    """All 7 states converge; the reported equilibrium is the converged guess with the
+    lowest V1+V2; failed or never-run guesses (later tiers, 0 iterations) carry NaN values,
+    converged ones a residual below tol; no guess exceeds max_iterations."""
+    assert eq.converged.all()
+    n = np.arange(len(STATES))
+    assert eq.guess_converged[n, eq.guess].all()
+    np.testing.assert_array_equal(eq.values, eq.guess_values[n, eq.guess])
+    totals = np.where(eq.guess_converged, eq.guess_values.sum(-1), np.inf)
+    np.testing.assert_array_equal(eq.values.sum(-1), totals.min(axis=1))
+    assert np.all(np.isnan(eq.guess_values[~eq.guess_converged]))
+    assert np.all(np.isfinite(eq.guess_values[eq.guess_converged]))
+    assert np.all(eq.guess_residual[eq.guess_converged] < TOL)
+    assert not eq.guess_converged[eq.guess_iterations == 0].any()
+    assert np.all((eq.guess_iterations >= 0) & (eq.guess_iterations <= OPTIONS.max_iterations))
+
+
+def test_returned_residual_is_below_tolerance(eq) -> None:
+    """The returned (dense, full-system) solution of every converged state has a shooting
+    residual below tol, as has its winning guess."""
+    assert np.all(eq.residual < TOL)
+    n = np.arange(len(STATES))
+    assert np.all(eq.guess_residual[n, eq.guess] < TOL)
+
+
+# ---------------------------------------------------------------------------------------
+# The Pontryagin conditions of the returned solutions, re-checked on the output grid
+# ---------------------------------------------------------------------------------------
+
+
+def test_grid_and_boundary_conditions(eq) -> None:
+    """ts is uniform on [t0, T] with K points; states[0] == x0 exactly; at ts[-1] each
+    player's co-state is (alpha, -2 (v_i - vbar)) on its own entries and 0 elsewhere, to the
+    solver tolerance (the terminal defect is part of the shooting residual)."""
+    for n in range(len(STATES)):
+        t = eq.ts[n]
+        assert t[0] == T0[n] and t[-1] == T
+        np.testing.assert_allclose(np.diff(t), (T - T0[n]) / (K - 1), rtol=1e-9)
+        np.testing.assert_array_equal(eq.states[n, 0], STATES[n])
+        xT = eq.states[n, -1]
+        want = np.array([[1e-6, -2 * (xT[1] - 18.0), 0, 0], [0, 0, 1e-6, -2 * (xT[3] - 18.0)]])
+        np.testing.assert_allclose(eq.costates[n, -1], want, rtol=0, atol=TOL)
+
+
+def test_controls_are_the_control_law_of_the_returned_costates(eq) -> None:
+    """controls[k, i] == clip(lambda_i[v_i](t_k) / 2, -5, 10) at every grid point."""
+    lam_v = np.stack([eq.costates[:, :, 0, 1], eq.costates[:, :, 1, 3]], axis=-1)
+    np.testing.assert_allclose(eq.controls, np.clip(lam_v / 2, -5.0, 10.0), rtol=0, atol=1e-13)
+
+
+def test_states_and_costates_follow_the_dynamics_on_the_grid(eq) -> None:
+    """Trapezoid rule on every output step, with error bounds from the returned solution:
+
+    - d_i' = v_i: error <= h^3/12 sup|d_i'''| = h^3/12 sup|u_i'|, and |u_i'| <= |lambda_i[d_i]|/2
+      (u_i = clip(lambda_i[v_i]/2), lambda_i[v_i]' = -lambda_i[d_i]);
+    - v_i' = u_i: u_i is Lipschitz with that constant, so error <= h^2/4 sup|u_i'|;
+    - lambda_i[v_j]' = -lambda_i[d_j]: error <= h^2/4 sup|d phi_i / d d_j| (the oracle's rhs).
+
+    The sups are taken over the grid, with a 50% allowance for RK4's own local error and for
+    peaks between grid points. A misaligned grid, or states/controls/co-states of different
+    guesses, breaks these by orders of magnitude (h v ~ 0.1 m per step)."""
+    params = sr.IntersectionParams()
+    for n in range(len(STATES)):
+        t, x, u, lam = eq.ts[n], eq.states[n], eq.controls[n], eq.costates[n]
+        h = t[1] - t[0]
+        F = sr.fun(t, _bvp_y(eq, n), params)  # (12, K)
+        for i in range(2):
+            lip_u = 0.5 * np.abs(lam[:, i, 2 * i]).max()
+            d, v = x[:, 2 * i], x[:, 2 * i + 1]
+            err_d = np.abs(np.diff(d) - h * (v[1:] + v[:-1]) / 2)
+            err_v = np.abs(np.diff(v) - h * (u[1:, i] + u[:-1, i]) / 2)
+            assert err_d.max() <= 1.5 * h**3 / 12 * lip_u + 1e-11, (n, i, err_d.max())
+            assert err_v.max() <= 1.5 * h**2 / 4 * lip_u + 1e-11, (n, i, err_v.max())
+            for j in range(2):
+                lam_d, lam_v = lam[:, i, 2 * j], lam[:, i, 2 * j + 1]
+                lip = np.abs(F[4 + 4 * i + 2 * j]).max()
+                err = np.abs(np.diff(lam_v) + h * (lam_d[1:] + lam_d[:-1]) / 2)
+                assert err.max() <= 1.5 * h**2 / 4 * lip + 1e-11, (n, i, j, err.max())
+
+
+def test_values_are_the_cost_of_the_returned_trajectory(eq, reintegrated) -> None:
+    """V_i = int (u_i^2 + phi_i) dt + g_i(x(T)), re-integrated by the oracle step by step
+    from the returned grid points, equals the reported values to 1e-4 relative (distinct
+    equilibria of one state differ by more than 1%, mirrored ones swap V1 and V2). A plain
+    Simpson rule on the output grid is not accurate enough: the penalty varies on
+    1/(gamma v) ~ 0.01 s, the grid step."""
+    for n in range(len(STATES)):
+        V = reintegrated[n].sum(axis=1) + sr.terminal_cost(eq.states[n, -1])
+        np.testing.assert_allclose(eq.values[n], V, rtol=1e-4, err_msg=f"state {n}")
+
+
+# ---------------------------------------------------------------------------------------
+# Symmetry, scipy, time consistency
+# ---------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(("a", "b"), SWAPS)
+def test_swapping_the_players_swaps_the_equilibrium(eq, a, b) -> None:
+    """x0 = (d1,v1,d2,v2) and (d2,v2,d1,v1) give swapped values (1e-6 relative), swapped
+    state and control trajectories, and swapped co-states."""
+    assert np.array_equal(STATES[b], STATES[a][SWAP_STATE])
+    np.testing.assert_allclose(eq.values[b], eq.values[a][::-1], rtol=1e-6)
+    np.testing.assert_allclose(eq.states[b], eq.states[a][:, SWAP_STATE], rtol=0, atol=1e-6)
+    np.testing.assert_allclose(eq.controls[b], eq.controls[a][:, ::-1], rtol=0, atol=1e-6)
+    scale = np.abs(eq.costates[a]).max()
+    np.testing.assert_allclose(eq.costates[b], _swap_costates(eq.costates[a]), rtol=0, atol=1e-6 * scale)
+
+
+@pytest.mark.parametrize("n", SCIPY_STATES)
+def test_agrees_with_scipy_solve_bvp(eq, scipy_ref, n) -> None:
+    """Against solve_bvp (tol 1e-3) from the same seven guesses: the best V1+V2 and each
+    V_i within 0.1%, and x(t), u(t) within 0.05 at 13 times on [t0, T]. For the
+    symmetric state the two mirrored equilibria tie in V1+V2, so either orientation is
+    accepted for the per-player checks."""
+    ref = scipy_ref[n]
+    assert ref.converged
+    V_ref = ref.values
+    V = eq.values[n]
+    assert abs(V.sum() - V_ref.sum()) <= 1e-3 * abs(V_ref.sum()), (V, V_ref)
+    idx = np.linspace(0, K - 1, 13).round().astype(int)
+    y_ref = ref.trajectory(eq.ts[n, idx])
+    x_ref, u_ref = y_ref[:4].T, np.clip(y_ref[[5, 11]].T / 2, -5.0, 10.0)
+    if np.array_equal(STATES[n][:2], STATES[n][2:]) and not np.allclose(V, V_ref, rtol=1e-3):
+        V_ref, x_ref, u_ref = V_ref[::-1], x_ref[:, SWAP_STATE], u_ref[:, ::-1]
+    np.testing.assert_allclose(V, V_ref, rtol=1e-3)
+    np.testing.assert_allclose(eq.states[n, idx], x_ref, rtol=0, atol=0.05)
+    np.testing.assert_allclose(eq.controls[n, idx], u_ref, rtol=0, atol=0.05)
+
+
+def test_state_played_from_t0_1(eq, scipy_ref) -> None:
+    """A state solved with t0 = 1 (per-sample t0 in a batch whose other states start at 0)
+    is an equilibrium on [1, 3]: ts spans [1, 3], starts at x0, and its values match
+    solve_bvp at t0 = 1 within 0.1%."""
+    n = 5
+    assert eq.ts[n, 0] == 1.0 and eq.ts[n, -1] == 3.0
+    np.testing.assert_array_equal(eq.states[n, 0], STATES[n])
+    ref = scipy_ref[n]
+    assert ref.t0 == 1.0 and ref.converged
+    np.testing.assert_allclose(eq.values[n], ref.values, rtol=1e-3)
+
+
+def test_time_consistency_of_the_restarted_equilibrium(eq, restart, reintegrated) -> None:
+    """Restarting state 0's equilibrium at (x*(1), t0 = 1) gives the same remaining
+    trajectory (states, co-states) on the grid points the two runs share (t = 1, 1.02, ...,
+    3) and values equal to the remaining cost of the t0 = 0 solution (an open-loop Nash
+    equilibrium restricts to an equilibrium of the remaining game; the solver selects the
+    same one). The RK4 steps differ (0.01 vs 0.0067 s), but after t = 1 the penalty is
+    <= 3e-5 on this trajectory, where RK4 is near exact: tolerance 1e-6, measured ~1e-9."""
+    x1, rs = restart
+    assert rs.converged[0] and rs.residual[0] < TOL
+    assert rs.ts[0, 0] == 1.0 and rs.ts[0, -1] == 3.0
+    np.testing.assert_array_equal(rs.states[0, 0], x1)
+    orig, new = slice(K_ONE, None, 2), slice(None, None, 3)
+    np.testing.assert_allclose(rs.ts[0, new], eq.ts[0, orig], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(rs.states[0, new], eq.states[0, orig], rtol=0, atol=1e-6)
+    scale = np.abs(eq.costates[0, K_ONE:]).max()
+    np.testing.assert_allclose(rs.costates[0, new], eq.costates[0, orig], rtol=0, atol=1e-6 * scale)
+    remaining = reintegrated[0][:, K_ONE:].sum(axis=1) + sr.terminal_cost(eq.states[0, -1])
+    np.testing.assert_allclose(rs.values[0], remaining, rtol=1e-6)
+
+
+def test_single_state_input_gives_a_batch_of_one(restart) -> None:
+    """x0 of shape (n,) returns every field with a leading axis of N = 1."""
+    x1, rs = restart
+    assert x1.shape == (4,)
+    assert rs.x0.shape == (1, 4) and rs.t0.shape == (1,) and rs.values.shape == (1, 2)
+    assert rs.converged.shape == (1,) and rs.ts.shape == (1, K)
+    assert rs.states.shape == (1, K, 4) and rs.costates.shape == (1, K, 2, 4)
+    assert rs.controls.shape == (1, K, 2) and rs.guess_values.shape == (1, G, 2)
+    assert rs.guess_converged.shape == (1, G) and rs.guess_iterations.shape == (1, G)
+
+
+# ---------------------------------------------------------------------------------------
+# No-interaction limit and batching
+# ---------------------------------------------------------------------------------------
+
+
+def test_no_interaction_limit_matches_lq_closed_form(far) -> None:
+    """With R = 1000 each player solves its own LQ problem: values equal
+    `lq_closed_form` to 1e-8 relative or 1e-10 absolute (a player already at vbar has
+    V = -alpha d(T) ~ -7e-5) -- the trajectory is polynomial (d cubic, v quadratic,
+    lambda_v affine) so RK4 is exact, and Newton is exact on the linear system once the clip
+    set is settled; every guess that runs finds that unique equilibrium; lambda_i[d_i] =
+    alpha and the controls are affine in t with slope -alpha/2."""
+    eq = far[BATCH]
+    ran = eq.guess_iterations > 0
+    assert eq.converged.all() and eq.guess_converged[ran].all() and ran[:, 0].all()
+    lq = np.stack([sr.lq_closed_form(x, t, FAR_PARAMS) for x, t in zip(STATES, T0)])
+    np.testing.assert_allclose(eq.values, lq, rtol=1e-8, atol=1e-10)
+    want = np.broadcast_to(lq[:, None], eq.guess_values.shape)
+    np.testing.assert_allclose(eq.guess_values[ran], want[ran], rtol=1e-8, atol=1e-10)
+    np.testing.assert_allclose(eq.costates[:, :, 0, 0], 1e-6, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(eq.costates[:, :, 1, 2], 1e-6, rtol=0, atol=1e-9)
+    du = np.diff(eq.controls, axis=1) / np.diff(eq.ts, axis=1)[..., None]
+    np.testing.assert_allclose(du, -0.5e-6, rtol=0, atol=1e-9)
+
+
+def test_batch_size_does_not_change_results(far) -> None:
+    """Lanes in padded rounds of 4 (7 states in dense batches of 4 + 3 padded) give the
+    same shapes, values and trajectories as batch_size=None (all at once), to roundoff."""
+    a, b = far[BATCH], far[None]
+    for field in dataclasses.fields(a):
+        x, y = getattr(a, field.name), getattr(b, field.name)
+        assert x.shape == y.shape, field.name
+        if x.dtype == np.float64:
+            np.testing.assert_allclose(x, y, rtol=1e-12, atol=1e-11, err_msg=field.name)
+        else:
+            np.testing.assert_array_equal(x, y, err_msg=field.name)
+
+
+def test_no_converged_guess_gives_nan_not_a_value(one_iteration) -> None:
+    """With one Newton iteration per guess the default game's state 0 cannot converge:
+    converged is False, values are NaN, every guess is marked failed with NaN values after
+    exactly 1 iteration, and the kept trajectory (guess of the smallest residual) starts at
+    x0 and has a residual above tol. Custom guesses set G = 3."""
+    eq = one_iteration["default"]
+    assert eq.values.shape == (1, 2) and eq.guess_values.shape == (1, 3, 2)
+    assert not eq.converged[0]
+    assert np.all(np.isnan(eq.values))
+    assert not eq.guess_converged.any()
+    assert np.all(np.isnan(eq.guess_values))
+    np.testing.assert_array_equal(eq.guess_iterations, [[1, 1, 1]])
+    assert eq.guess[0] == np.argmin(eq.guess_residual[0])
+    assert np.all(eq.guess_residual >= TOL) and eq.residual[0] >= TOL
+    np.testing.assert_array_equal(eq.states[0, 0], STATES[0])
+    np.testing.assert_array_equal(eq.ts[0, [0, -1]], [0.0, T])
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="package bug: a guess counts as converged only if optimistix reported success, "
+    "i.e. the residual was seen below tol *before* a Newton step; a lane whose last allowed "
+    "step lands on the solution is discarded. R=1000 game, x0=(15,25,20,18), guesses "
+    "(5,-5),(-5,5),(0,0), SolverOptions(max_iterations=1, round_iterations=1): guess (0,0) "
+    "has guess_residual 4e-14 < tol=1e-6 but guess_converged False, and the state reports "
+    "converged=False, values NaN with residual 1e-14 (SolverOptions documents tol as: a "
+    "guess has converged when its max-abs shooting residual is below tol)",
+)
+def test_converged_means_residual_below_tol(one_iteration) -> None:
+    """`guess_converged` is exactly `guess_residual < tol` (finite values), and a state
+    converges exactly when its returned solution's residual is below tol."""
+    for eq in one_iteration.values():
+        np.testing.assert_array_equal(eq.guess_converged, eq.guess_residual < TOL)
+        np.testing.assert_array_equal(eq.converged, eq.residual < TOL)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="package bug: SolverOptions.max_iterations is only checked between compiled "
+    "rounds of round_iterations (default 5) Newton iterations, so it is rounded up to a "
+    "multiple of round_iterations: R=1000 game, x0=(15,25,20,18), guesses (5,-5),(-5,5),(0,0), "
+    "SolverOptions(max_iterations=1) gives guess_iterations [[5,3,2]] and converged=True "
+    "(the default game with max_iterations=7 runs up to 10)",
+)
+def test_max_iterations_bounds_the_newton_iterations(one_iteration_five_per_round) -> None:
+    """No guess runs more Newton iterations than `max_iterations`."""
+    assert np.all(one_iteration_five_per_round.guess_iterations <= FIVE_PER_ROUND.max_iterations)
+
+
+# ---------------------------------------------------------------------------------------
+# Input validation (raises before anything is compiled)
+# ---------------------------------------------------------------------------------------
+
+_X2 = STATES[:2]
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "field"),
+    [
+        (dict(x0=np.zeros(5)), "x0"),
+        (dict(x0=np.zeros((2, 3))), "x0"),
+        (dict(x0=np.zeros((2, 4, 1))), "x0"),
+        (dict(x0=np.zeros((0, 4))), "x0"),
+        (dict(x0=np.zeros(0)), "x0"),
+        (dict(x0=np.array([15.0, np.nan, 20.0, 18.0])), "x0"),
+        (dict(x0=np.array([[15.0, 25.0, 20.0, 18.0], [15.0, 25.0, np.inf, 18.0]])), "x0"),
+        (dict(x0=_X2, t0=3.0), "t0"),
+        (dict(x0=_X2, t0=3.5), "t0"),
+        (dict(x0=_X2, t0=-0.1), "t0"),
+        (dict(x0=_X2, t0=np.nan), "t0"),
+        (dict(x0=_X2, t0=np.inf), "t0"),
+        (dict(x0=_X2, t0=np.array([0.0, 3.0])), "t0"),
+        (dict(x0=_X2, t0=np.array([0.0, np.nan])), "t0"),
+        (dict(x0=_X2, t0=np.zeros(3)), "t0"),
+        (dict(x0=_X2, t0=np.zeros((2, 1))), "t0"),
+        (dict(x0=_X2, guesses=np.zeros(7)), "guesses"),
+        (dict(x0=_X2, guesses=np.zeros((7, 3))), "guesses"),
+        (dict(x0=_X2, guesses=np.zeros((0, 2))), "guesses"),
+        (dict(x0=_X2, guesses=np.array([[0.0, np.nan]])), "guesses"),
+    ],
+)
+def test_invalid_inputs_raise_naming_the_argument(game, kwargs, field) -> None:
+    """Wrong shapes, non-finite entries, t0 outside [0, T), or an empty batch raise
+    ValueError naming the argument."""
+    kwargs = dict(kwargs)
+    x0 = kwargs.pop("x0")
+    with pytest.raises(ValueError, match=re.escape(f"`{field}`")):
+        nash_jax.solve(game, x0, **kwargs)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="package bug (minor): an empty guess sequence, guesses=[] or (), raises "
+    "IndexError('list index out of range') from `guesses[0]` in _check_inputs instead of "
+    "the ValueError naming `guesses`",
+)
+@pytest.mark.parametrize("guesses", [[], ()])
+def test_empty_guess_sequence_raises_naming_it(game, guesses) -> None:
+    """guesses=[] (no tier at all) raises ValueError naming `guesses`."""
+    with pytest.raises(ValueError, match=re.escape("`guesses`")):
+        nash_jax.solve(game, _X2, guesses=guesses)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="package bug (minor): solve does not validate batch_size; batch_size=0 raises "
+    "ValueError('range() arg 3 must not be zero') and batch_size=-1 raises "
+    "TypeError('map() missing 1 required positional argument: tree'), neither naming batch_size",
+)
+@pytest.mark.parametrize("batch_size", [0, -1])
+def test_invalid_batch_size_raises_naming_it(game, batch_size) -> None:
+    """A non-positive batch_size raises ValueError naming `batch_size`."""
+    with pytest.raises(ValueError, match="batch_size"):
+        nash_jax.solve(game, _X2, batch_size=batch_size)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="package bug (cosmetic): for x0 of shape (5,) the error says 'got (1, 5)' -- it "
+    "reports the shape after adding the batch axis, not the shape the caller passed",
+)
+def test_x0_shape_error_reports_the_given_shape(game) -> None:
+    """The x0 shape error quotes the shape the caller passed."""
+    with pytest.raises(ValueError, match=re.escape("got (5,)")):
+        nash_jax.solve(game, np.zeros(5))
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "field"),
+    [
+        (dict(num_segments=0), "num_segments"),
+        (dict(steps_per_segment=0), "steps_per_segment"),
+        (dict(max_iterations=0), "max_iterations"),
+        (dict(round_iterations=0), "round_iterations"),
+        (dict(max_step=0.0), "max_step"),
+        (dict(max_step=float("nan")), "max_step"),
+        (dict(backtracking=()), "backtracking"),
+        (dict(backtracking=(1.0, 1.5)), "backtracking"),
+        (dict(backtracking=(1.0, 0.0)), "backtracking"),
+        (dict(tol=0.0), "tol"),
+        (dict(tol=float("nan")), "tol"),
+    ],
+)
+def test_invalid_solver_options_raise_naming_the_field(kwargs, field) -> None:
+    """SolverOptions rejects non-positive counts, step limits and tolerances, and step
+    fractions outside (0, 1], naming the field."""
+    with pytest.raises(ValueError, match=re.escape(f"`{field}`")):
+        nash_jax.SolverOptions(**kwargs)
