@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
-from jaxtyping import Array, Float, Scalar
+from jaxtyping import Array, Float, Int, Scalar
 
 from ._game import AbstractGame
 from ._integrate import segment_flow
@@ -184,13 +184,21 @@ class ShootingNewton(optx.AbstractRootFinder):
         return new_y, new_state, None
 
     def terminate(self, fn, y, args, options, state, tags):
-        del fn, y, args, options, tags
+        del fn, y, args, tags
         done = state.residual < self.atol
         bad = ~jnp.isfinite(state.residual) & (state.step > 0)
         result = optx.RESULTS.where(
             bad, optx.RESULTS.nonlinear_divergence, optx.RESULTS.successful
         )
-        return done | bad, result
+        stop = done | bad
+        budget = options.get("budget")  # a per-lane cap below `max_steps`, if given
+        if budget is not None:
+            spent = ~stop & (state.step >= budget)
+            result = optx.RESULTS.where(
+                spent, optx.RESULTS.nonlinear_max_steps_reached, result
+            )
+            stop = stop | spent
+        return stop, result
 
     def postprocess(self, fn, y, aux, args, options, state, tags, result):
         return y, aux, {"residual": state.residual}
@@ -203,14 +211,19 @@ def solve_shooting(
     t0: Float[Array, ""],
     solver: ShootingNewton,
     max_steps: int,
+    budget: Int[Array, ""] | None = None,
 ) -> optx.Solution:
-    """Run `solver` on the shooting system from `y0` (one lane; `vmap` it)."""
+    """Run `solver` on the shooting system from `y0` (one lane; `vmap` it), for at most
+    `max_steps` iterations, or `budget` (traced, per lane) where that is smaller."""
+    options = {"shooting": shooting}
+    if budget is not None:
+        options["budget"] = budget
     return optx.root_find(
         shooting.residual,
         solver,
         y0,
         args=(x0, t0),
-        options={"shooting": shooting},
+        options=options,
         max_steps=max_steps,
         throw=False,
     )

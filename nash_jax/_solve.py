@@ -64,6 +64,7 @@ class SolverOptions(eqx.Module):
 
 
 @eqx.filter_jit
+@eqx.debug.assert_max_traces(max_traces=None)  # counts traces: see tests
 def _initial_unknowns(game, options: SolverOptions, active, x0, t0, controls):
     """Constant-control guesses, restricted to the active components."""
     shooting = options.shooting(game, active)
@@ -78,16 +79,20 @@ def _initial_unknowns(game, options: SolverOptions, active, x0, t0, controls):
 
 
 @eqx.filter_jit
-def _newton_round(game, options: SolverOptions, active, x0, t0, y):
-    """`options.round_iterations` Newton iterations on every lane (one compiled program)."""
+@eqx.debug.assert_max_traces(max_traces=None)  # counts traces: see tests
+def _newton_round(game, options: SolverOptions, active, x0, t0, y, budget):
+    """Up to `options.round_iterations` Newton iterations on every lane, or the lane's
+    remaining `budget` where that is fewer (one compiled program)."""
     shooting = options.shooting(game, active)
 
-    def lane(x, t, y_lane):
-        sol = solve_shooting(shooting, y_lane, x, t, options.newton(), options.round_iterations)
+    def lane(x, t, y_lane, b):
+        sol = solve_shooting(
+            shooting, y_lane, x, t, options.newton(), options.round_iterations, b
+        )
         done = sol.result == optx.RESULTS.successful
         return sol.value, done, sol.stats["num_steps"]
 
-    return jax.vmap(lane)(x0, t0, y)
+    return jax.vmap(lane)(x0, t0, y, budget)
 
 
 def _trajectory(shooting: MultipleShooting, y: ShootingUnknowns, x0, t0, save_steps):
@@ -108,6 +113,7 @@ def _trajectory(shooting: MultipleShooting, y: ShootingUnknowns, x0, t0, save_st
 
 
 @eqx.filter_jit
+@eqx.debug.assert_max_traces(max_traces=None)  # counts traces: see tests
 def _evaluate(game, options: SolverOptions, active, x0, t0, y):
     """Values and residuals of every lane's final unknowns."""
     shooting = options.shooting(game, active)
@@ -120,6 +126,7 @@ def _evaluate(game, options: SolverOptions, active, x0, t0, y):
 
 
 @eqx.filter_jit
+@eqx.debug.assert_max_traces(max_traces=None)  # counts traces: see tests
 def _dense(game, options: SolverOptions, active, x0, t0, y):
     """The full system (all co-state entries) from a solution of the active one, and its
     states, co-states and controls at every RK4 step.
@@ -138,13 +145,13 @@ def _dense(game, options: SolverOptions, active, x0, t0, y):
         sol = solve_shooting(
             shooting, ShootingUnknowns(costates0, nodes), x0b, t0b, options.newton(), 3
         )
-        zs, _, res = _trajectory(shooting, sol.value, x0b, t0b, save_steps=True)
+        zs, values, res = _trajectory(shooting, sol.value, x0b, t0b, save_steps=True)
         # each segment's last point repeats the next segment's first; keep the final one
         z = jnp.concatenate([zs[:, :-1].reshape(-1, zs.shape[-1]), zs[-1, -1:]])
         x, lam = unpack(game, z)
         u = jax.vmap(lambda xi, li: equilibrium_controls(game, xi, li))(x, lam)
         ts = jnp.linspace(t0b, game.horizon, z.shape[0])
-        return ts, x, lam, u, res
+        return ts, x, lam, u, values, res
 
     return jax.vmap(lane)(x0, t0, y)
 
@@ -198,6 +205,7 @@ def _run_newton(game, options, active, x0, t0, y, slots, progress):
         y_new, done, steps = _newton_round(
             game, options, active, jnp.asarray(x0[lanes]), jnp.asarray(t0[lanes]),
             jax.tree.map(lambda a: jnp.asarray(a[lanes]), y),
+            jnp.asarray(options.max_iterations - iterations[lanes]),
         )
         y_new, done, steps = jax.tree.map(np.asarray, (y_new, done, steps))
         ids = slot_lane[live]
@@ -215,10 +223,11 @@ def _run_newton(game, options, active, x0, t0, y, slots, progress):
 def _check_inputs(game: AbstractGame, x0, t0, guesses):
     n = game.state_dim
     x0 = np.asarray(x0, dtype=float)
+    shape = x0.shape
     if x0.ndim == 1:
         x0 = x0[None]
     if x0.ndim != 2 or x0.shape[1] != n:
-        raise ValueError(f"solve: `x0` must have shape ({n},) or (N, {n}), got {x0.shape}")
+        raise ValueError(f"solve: `x0` must have shape ({n},) or (N, {n}), got {shape}")
     if x0.shape[0] == 0:
         raise ValueError("solve: `x0` holds no state (N = 0)")
     if not np.all(np.isfinite(x0)):
@@ -235,6 +244,8 @@ def _check_inputs(game: AbstractGame, x0, t0, guesses):
         raise ValueError(f"solve: `t0` must lie in [0, T) = [0, {T}), got {t0}")
     if guesses is None:
         guesses = game.guess_controls()
+    if len(guesses) == 0:
+        raise ValueError(f"solve: `guesses` must hold at least one guess of shape ({game.n_players},)")
     if not isinstance(guesses, (tuple, list)) or np.ndim(guesses[0]) == 1:
         guesses = (guesses,)  # one array of guesses: a single tier
     tiers = []
@@ -290,6 +301,10 @@ def solve(
     **Raises:** `ValueError` for a wrong shape, a non-finite entry, or `t0` outside `[0, T)`.
     """
     enable_x64()
+    if batch_size is not None and (
+        isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1
+    ):
+        raise ValueError(f"solve: `batch_size` must be None or an integer >= 1, got {batch_size!r}")
     x0, t0, tiers = _check_inputs(game, x0, t0, guesses)
     game = jax.tree.map(
         lambda a: jnp.asarray(a, dtype=jnp.float64) if eqx.is_inexact_array(a) else a, game
@@ -321,7 +336,7 @@ def solve(
             lambda a, b, c: _initial_unknowns(game, options, active, a, b, c),
             slots, *args, lane_u[lanes],
         )  # fmt: skip
-        y_tier, newton_ok, its = _run_newton(
+        y_tier, _, its = _run_newton(
             game, options, active, *args, y_tier, slots, progress
         )
         v, r = _map_batches(
@@ -334,17 +349,20 @@ def solve(
         values[rows, c] = v
         residual[rows, c] = r
         iterations[rows, c] = its
-        ok[rows, c] = newton_ok & (r < options.tol) & np.all(np.isfinite(v), axis=-1)
+        # converged: the residual at the final unknowns is below tol (whether or not
+        # Newton saw it before its last step)
+        ok[rows, c] = (r < options.tol) & np.all(np.isfinite(v), axis=-1)
     total = np.where(ok, values.sum(-1), np.inf)
     converged = ok.any(axis=1)
     best = np.where(converged, np.argmin(total, axis=1), np.argmin(residual, axis=1))
     y_best = _take(y, np.arange(N) * G + best)
-    ts, states, costates, controls, res = _map_batches(
+    ts, states, costates, controls, dense_values, res = _map_batches(
         lambda a, b, c: _dense(game, options, active, a, b, c), min(slots, N), x0, t0, y_best
     )
     # the full system must hold too (this also guards the active-component detection)
     converged = converged & (res < options.tol)
-    best_values = np.where(converged[:, None], values[np.arange(N), best], np.nan)
+    # values of the returned (full-system) solution
+    best_values = np.where(converged[:, None], dense_values, np.nan)
     eq = Equilibria(
         x0=x0,
         t0=t0,

@@ -181,7 +181,7 @@ def test_bad_n_players_raises(n) -> None:
 
 # The package forms the pairwise sum as `sum_j s_j - s_i`, which cancels to within one
 # rounding of s_i ~ 1: phi is accurate to about eps * b = 2e-12 absolutely (its scale is
-# b = 1e4), not relatively in its 1e-27 tails (see the xfail test below).
+# b = 1e4), not relatively in its 1e-27 tails (see the tail test below).
 _PHI_ATOL = 1e-11
 
 # Positions inside, at the edges of, and outside the collision box [34.25, 38.75].
@@ -215,14 +215,6 @@ def test_collision_penalty_matches_spec_formula(theta) -> None:
         np.testing.assert_allclose(centre, [1e4, 1e4], rtol=1e-4)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="package bug (low severity): IntersectionGame.collision_penalty forms "
-    "sum_{j!=i} s(d_j, 1) as jnp.sum(other) - other, which cancels catastrophically when "
-    "s(d_i, 1) ~ 1: at x=(36.5, 20, 20, 20) it returns phi_1 = 0.0 instead of "
-    "b s(36.5, 5) s(20, 1) = 1.14e-27 (absolute error < eps*b, so harmless for the BVP, "
-    "but the docstring promises exactly the paper's product for two players)",
-)
 def test_two_player_penalty_is_the_exact_product_in_its_tails() -> None:
     """For two players phi_i = b s(d_i, theta_i) s(d_-i, 1) to full relative precision,
     also where one factor is tiny (player -i far from the box, player i inside it)."""

@@ -226,9 +226,11 @@ def test_every_state_converges_with_the_best_sum_selected(eq) -> None:
     assert eq.converged.all()
     n = np.arange(len(STATES))
     assert eq.guess_converged[n, eq.guess].all()
-    np.testing.assert_array_equal(eq.values, eq.guess_values[n, eq.guess])
+    # `values` are those of the returned full-system solution (after the polish that
+    # recovers the passive co-states), the winning guess's to roundoff
+    np.testing.assert_allclose(eq.values, eq.guess_values[n, eq.guess], rtol=1e-10)
     totals = np.where(eq.guess_converged, eq.guess_values.sum(-1), np.inf)
-    np.testing.assert_array_equal(eq.values.sum(-1), totals.min(axis=1))
+    np.testing.assert_array_equal(eq.guess_values[n, eq.guess].sum(-1), totals.min(axis=1))
     assert np.all(np.isnan(eq.guess_values[~eq.guess_converged]))
     assert np.all(np.isfinite(eq.guess_values[eq.guess_converged]))
     assert np.all(eq.guess_residual[eq.guess_converged] < TOL)
@@ -447,16 +449,6 @@ def test_no_converged_guess_gives_nan_not_a_value(one_iteration) -> None:
     np.testing.assert_array_equal(eq.ts[0, [0, -1]], [0.0, T])
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="package bug: a guess counts as converged only if optimistix reported success, "
-    "i.e. the residual was seen below tol *before* a Newton step; a lane whose last allowed "
-    "step lands on the solution is discarded. R=1000 game, x0=(15,25,20,18), guesses "
-    "(5,-5),(-5,5),(0,0), SolverOptions(max_iterations=1, round_iterations=1): guess (0,0) "
-    "has guess_residual 4e-14 < tol=1e-6 but guess_converged False, and the state reports "
-    "converged=False, values NaN with residual 1e-14 (SolverOptions documents tol as: a "
-    "guess has converged when its max-abs shooting residual is below tol)",
-)
 def test_converged_means_residual_below_tol(one_iteration) -> None:
     """`guess_converged` is exactly `guess_residual < tol` (finite values), and a state
     converges exactly when its returned solution's residual is below tol."""
@@ -465,14 +457,6 @@ def test_converged_means_residual_below_tol(one_iteration) -> None:
         np.testing.assert_array_equal(eq.converged, eq.residual < TOL)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="package bug: SolverOptions.max_iterations is only checked between compiled "
-    "rounds of round_iterations (default 5) Newton iterations, so it is rounded up to a "
-    "multiple of round_iterations: R=1000 game, x0=(15,25,20,18), guesses (5,-5),(-5,5),(0,0), "
-    "SolverOptions(max_iterations=1) gives guess_iterations [[5,3,2]] and converged=True "
-    "(the default game with max_iterations=7 runs up to 10)",
-)
 def test_max_iterations_bounds_the_newton_iterations(one_iteration_five_per_round) -> None:
     """No guess runs more Newton iterations than `max_iterations`."""
     assert np.all(one_iteration_five_per_round.guess_iterations <= FIVE_PER_ROUND.max_iterations)
@@ -519,12 +503,6 @@ def test_invalid_inputs_raise_naming_the_argument(game, kwargs, field) -> None:
         nash_jax.solve(game, x0, **kwargs)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="package bug (minor): an empty guess sequence, guesses=[] or (), raises "
-    "IndexError('list index out of range') from `guesses[0]` in _check_inputs instead of "
-    "the ValueError naming `guesses`",
-)
 @pytest.mark.parametrize("guesses", [[], ()])
 def test_empty_guess_sequence_raises_naming_it(game, guesses) -> None:
     """guesses=[] (no tier at all) raises ValueError naming `guesses`."""
@@ -532,12 +510,6 @@ def test_empty_guess_sequence_raises_naming_it(game, guesses) -> None:
         nash_jax.solve(game, _X2, guesses=guesses)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="package bug (minor): solve does not validate batch_size; batch_size=0 raises "
-    "ValueError('range() arg 3 must not be zero') and batch_size=-1 raises "
-    "TypeError('map() missing 1 required positional argument: tree'), neither naming batch_size",
-)
 @pytest.mark.parametrize("batch_size", [0, -1])
 def test_invalid_batch_size_raises_naming_it(game, batch_size) -> None:
     """A non-positive batch_size raises ValueError naming `batch_size`."""
@@ -545,11 +517,6 @@ def test_invalid_batch_size_raises_naming_it(game, batch_size) -> None:
         nash_jax.solve(game, _X2, batch_size=batch_size)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="package bug (cosmetic): for x0 of shape (5,) the error says 'got (1, 5)' -- it "
-    "reports the shape after adding the batch axis, not the shape the caller passed",
-)
 def test_x0_shape_error_reports_the_given_shape(game) -> None:
     """The x0 shape error quotes the shape the caller passed."""
     with pytest.raises(ValueError, match=re.escape("got (5,)")):
@@ -577,3 +544,19 @@ def test_invalid_solver_options_raise_naming_the_field(kwargs, field) -> None:
     fractions outside (0, 1], naming the field."""
     with pytest.raises(ValueError, match=re.escape(f"`{field}`")):
         nash_jax.SolverOptions(**kwargs)
+
+
+def test_new_parameters_and_states_reuse_the_compiled_programs() -> None:
+    """Game parameters are traced, not static: solving a game with other parameter values
+    (and other states of the same count) compiles nothing new (trace counts of every
+    compiled piece of `solve` are unchanged)."""
+    import equinox as eqx
+    from nash_jax import _solve
+
+    pieces = [_solve._initial_unknowns, _solve._newton_round, _solve._evaluate, _solve._dense]
+    x0 = np.array([[17.0, 21.0, 18.0, 20.0], [16.0, 24.0, 19.0, 19.0]])
+    nash_jax.solve(nash_jax.intersection(), x0)
+    before = [eqx.debug.get_num_traces(p) for p in pieces]
+    eq = nash_jax.solve(nash_jax.intersection(b=2e4, theta=[1.0, 5.0], vbar=20.0), x0 + 0.5)
+    assert [eqx.debug.get_num_traces(p) for p in pieces] == before
+    assert eq.converged.all()

@@ -54,7 +54,11 @@ class IntersectionGame(AbstractGame):
         d = x[0::2]
         own = _zone_factor(d, self.theta, self.gamma, self.R, self.L, self.W)
         other = _zone_factor(d, 1.0, self.gamma, self.R, self.L, self.W)
-        return self.b * own * (jnp.sum(other) - other)
+        # sum over the other players, term by term (a total minus own term would cancel
+        # in the penalty's far tails)
+        P = self.n_players
+        others = jnp.stack([sum(other[j] for j in range(P) if j != i) for i in range(P)])
+        return self.b * own * others
 
     def running_loss(self, x, u):
         return u**2 + self.collision_penalty(x)
