@@ -1,7 +1,8 @@
 """Throughput and quality of `nash_jax.solve` against scipy's `solve_bvp` (issue 2, item 5).
 
     python benchmarks/bvp_throughput.py --n 512 --scipy-n 16 --scipy-processes 2 \
-        [--guesses default7|rich12] [--scipy-rich] [--out benchmarks/results/bvp_throughput.json]
+        [--guesses tiered|default7|rich12] [--scipy-rich] [--scipy-fd-n 8]
+        [--out benchmarks/results/bvp_throughput.json]
 
 What it measures, all in one run on one machine:
 
@@ -69,6 +70,9 @@ def _args(argv: list[str] | None) -> argparse.Namespace:
                    help="initial guesses of both solvers (tiered: the game's default)")  # fmt: skip
     p.add_argument("--scipy-rich", action="store_true",
                    help="also solve the subsample with scipy from the 12 RICH_GUESSES")  # fmt: skip
+    p.add_argument("--scipy-fd-n", type=int, default=0,
+                   help="also time scipy with finite-difference Jacobians (solve_bvp's "
+                   "default, no fun_jac/bc_jac) on the first N states (0: skip)")  # fmt: skip
     p.add_argument("--scipy-tol", type=float, default=1e-3, help="solve_bvp tol (1e-3)")
     p.add_argument("--out", type=Path, default=Path("benchmarks/results/bvp_throughput.json"))
     a = p.parse_args(argv)
@@ -163,17 +167,17 @@ def _time_nash_jax(game, X, guesses, options, batch_size) -> dict[str, Any]:
     }
 
 
-def _solve_scipy_tiered(X, params, tiers, tol, processes):
+def _solve_scipy_tiered(X, params, tiers, tol, processes, analytic_jacobian):
     """scipy on the same guess tiers as nash_jax: a tier runs only for the states that no
     earlier tier solved. Returns a `BatchResult`-like object over all tiers' guesses."""
-    res = ref.solve_states(X, 0.0, params, guesses=tiers[0], tol=tol, processes=processes)
+    kw = dict(tol=tol, processes=processes, analytic_jacobian=analytic_jacobian)
+    res = ref.solve_states(X, 0.0, params, guesses=tiers[0], **kw)
     values, converged, best = res.values.copy(), res.converged.copy(), res.best_guess.copy()
     seconds, offset = res.seconds.copy(), len(tiers[0])
     for tier in tiers[1:]:
         todo = np.flatnonzero(~converged)
         if todo.size:
-            more = ref.solve_states(X[todo], 0.0, params, guesses=tier, tol=tol,
-                                    processes=processes)  # fmt: skip
+            more = ref.solve_states(X[todo], 0.0, params, guesses=tier, **kw)
             values[todo], converged[todo] = more.values, more.converged
             best[todo] = np.where(more.converged, more.best_guess + offset, -1)
             seconds[todo] += more.seconds
@@ -183,17 +187,23 @@ def _solve_scipy_tiered(X, params, tiers, tol, processes):
     )(values, converged, best, seconds)
 
 
-def _time_scipy(X, params, guesses, tol, processes) -> dict[str, Any]:
+def _is_tiered(guesses) -> bool:
+    return isinstance(guesses[0][0], (tuple, list))
+
+
+def _time_scipy(X, params, guesses, tol, processes, analytic_jacobian=True) -> dict[str, Any]:
     t = time.perf_counter()
-    if isinstance(guesses, tuple):  # tiers
-        res = _solve_scipy_tiered(X, params, guesses, tol, processes)
+    if _is_tiered(guesses):
+        res = _solve_scipy_tiered(X, params, guesses, tol, processes, analytic_jacobian)
         guesses = [g for tier in guesses for g in tier]
     else:
-        res = ref.solve_states(X, 0.0, params, guesses=guesses, tol=tol, processes=processes)
+        res = ref.solve_states(X, 0.0, params, guesses=guesses, tol=tol, processes=processes,
+                               analytic_jacobian=analytic_jacobian)  # fmt: skip
     wall = time.perf_counter() - t
     return {
         "processes": processes,
         "tol": tol,
+        "analytic_jacobian": analytic_jacobian,
         "guesses": [list(g) for g in guesses],
         "wall_seconds": wall,
         "states_per_second": X.shape[0] / wall,
@@ -327,6 +337,15 @@ def main(argv: list[str] | None = None) -> int:
                 sp["totals"], sp["converged"], rich["totals"], rich["converged"]
             )
 
+    fd = None
+    if args.scipy_fd_n:
+        print(f"scipy solve_bvp, finite-difference Jacobians: {args.scipy_fd_n} states",
+              flush=True)  # fmt: skip
+        fd = _time_scipy(X[: args.scipy_fd_n], params, guesses, args.scipy_tol,
+                         args.scipy_processes, analytic_jacobian=False)  # fmt: skip
+        result["speed_ratio_nash_jax_over_scipy_fd"] = (
+            nj["states_per_second"] / fd["states_per_second"]
+        )
     ratio = nj["states_per_second"] / sp["states_per_second"] if sp else None
     lines = [
         "",
@@ -335,13 +354,17 @@ def main(argv: list[str] | None = None) -> int:
         f"{nj['states_per_second']:>12.3f}{nj['success_rate']:>10.1%}"
         f"{nj['compile_seconds']:>11.1f}",
     ]
-    for name, r in ((f"scipy solve_bvp ({args.scipy_processes} proc)", sp),
-                    ("scipy solve_bvp rich12 (reference)", rich)):  # fmt: skip
+    for name, r, n in ((f"scipy solve_bvp ({args.scipy_processes} proc)", sp, args.scipy_n),
+                       ("scipy solve_bvp rich12 (reference)", rich, args.scipy_n),
+                       ("scipy solve_bvp, FD Jacobians", fd, args.scipy_fd_n)):  # fmt: skip
         if r is not None:
-            lines.append(f"{name:<34}{args.scipy_n:>8}{r['states_per_second']:>12.3f}"
+            lines.append(f"{name:<34}{n:>8}{r['states_per_second']:>12.3f}"
                          f"{r['success_rate']:>10.1%}{'-':>11}")  # fmt: skip
     if ratio is not None:
         lines.append(f"speed ratio nash_jax / scipy (states/s, same run): {ratio:.1f}x")
+        if fd is not None:
+            lines.append("speed ratio nash_jax / scipy with FD Jacobians (same run): "
+                         f"{result['speed_ratio_nash_jax_over_scipy_fd']:.1f}x")  # fmt: skip
         lines.append(f"lowest V1+V2 on the {args.scipy_n} shared states, nash_jax vs scipy "
                      f"({args.guesses}):")  # fmt: skip
         lines += _fmt_cmp(result["compare_nash_jax_vs_scipy"], "nash_jax", "scipy")
@@ -379,6 +402,7 @@ def main(argv: list[str] | None = None) -> int:
         "nash_jax": strip(nj),
         "scipy": strip(sp),
         "scipy_rich": strip(rich),
+        "scipy_fd_jacobian": strip(fd),
         "speed_ratio_nash_jax_over_scipy": ratio,
         **result,
         "comparison_keys": "a = first solver named in the key, b = second",

@@ -618,6 +618,7 @@ def _solve_one_guess(
     n_nodes: int,
     residual_factor: float,
     keep_sol: bool,
+    analytic_jacobian: bool = True,
 ) -> GuessResult:
     t_init, y_init = initial_guess(x0, accel, t0, params, n_nodes)
 
@@ -635,7 +636,8 @@ def _solve_one_guess(
 
     start = time.perf_counter()
     with np.errstate(over="ignore", invalid="ignore"):
-        sol = solve_bvp(f, bc, t_init, y_init, fun_jac=fj, bc_jac=bcj, tol=tol, max_nodes=max_nodes)
+        jacobians = dict(fun_jac=fj, bc_jac=bcj) if analytic_jacobian else {}
+        sol = solve_bvp(f, bc, t_init, y_init, tol=tol, max_nodes=max_nodes, **jacobians)
     seconds = time.perf_counter() - start
 
     finite = bool(np.all(np.isfinite(sol.y)))
@@ -671,6 +673,7 @@ def solve_state(
     n_nodes: int = 41,
     residual_factor: float = 10.0,
     keep_sol: bool = True,
+    analytic_jacobian: bool = True,
 ) -> StateResult:
     """Solve the open-loop Nash BVP for one initial state from every guess.
 
@@ -687,6 +690,8 @@ def solve_state(
       collocation residual is at most ``residual_factor * tol`` (see :class:`GuessResult`).
     - `keep_sol`: keep the ``solve_bvp`` result objects (needed by
       :meth:`StateResult.trajectory`).
+    - `analytic_jacobian`: give ``solve_bvp`` the hand-derived ``fun_jac`` and ``bc_jac``;
+      ``False`` lets it use finite differences (its default, as a plain pipeline would).
 
     **Returns:** a :class:`StateResult`; ``best_index`` is the converged guess with the lowest
     ``V_1 + V_2``, or ``None`` if none converged (no value is invented).
@@ -697,7 +702,10 @@ def solve_state(
         raise ValueError(f"t0={t0} must lie in [0, T={params.T})")
     start = time.perf_counter()
     results = [
-        _solve_one_guess(x0_arr, t0, g, params, tol, max_nodes, n_nodes, residual_factor, keep_sol)
+        _solve_one_guess(
+            x0_arr, t0, g, params, tol, max_nodes, n_nodes, residual_factor, keep_sol,
+            analytic_jacobian,
+        )
         for g in guesses
     ]
     totals = np.array([r.total if r.converged else np.inf for r in results])
@@ -752,9 +760,10 @@ class BatchResult:
 
 def _solve_state_summary(args: tuple[Any, ...]) -> dict[str, Any]:
     """Top-level (spawn-safe) worker: solve one state and return plain arrays."""
-    x0, t0, params, guesses, tol, max_nodes, n_nodes, residual_factor, t_eval = args
+    x0, t0, params, guesses, tol, max_nodes, n_nodes, residual_factor, t_eval, jac = args
     res = solve_state(
-        x0, t0, params, guesses, tol, max_nodes, n_nodes, residual_factor, keep_sol=t_eval is not None
+        x0, t0, params, guesses, tol, max_nodes, n_nodes, residual_factor,
+        keep_sol=t_eval is not None, analytic_jacobian=jac,
     )
     traj = None
     if t_eval is not None:
@@ -783,6 +792,7 @@ def solve_states(
     t_eval: np.ndarray | None = None,
     processes: int = 1,
     progress: Callable[[int, int], None] | None = None,
+    analytic_jacobian: bool = True,
 ) -> BatchResult:
     """Solve many initial states (see :func:`solve_state`), optionally in parallel.
 
@@ -797,6 +807,7 @@ def solve_states(
     - `processes`: worker processes; ``> 1`` uses a ``spawn`` multiprocessing pool (call from
       under ``if __name__ == "__main__":`` in scripts).
     - `progress`: optional callback ``progress(done, N)`` after each state.
+    - `analytic_jacobian`: as in :func:`solve_state`.
 
     **Returns:** a :class:`BatchResult`.
     """
@@ -806,7 +817,8 @@ def solve_states(
     guesses = tuple((float(a), float(b)) for a, b in guesses)
     t_eval_arr = None if t_eval is None else np.asarray(t_eval, dtype=float)
     jobs = [
-        (X0[k], float(t0s[k]), params, guesses, tol, max_nodes, n_nodes, residual_factor, t_eval_arr)
+        (X0[k], float(t0s[k]), params, guesses, tol, max_nodes, n_nodes, residual_factor, t_eval_arr,
+         analytic_jacobian)
         for k in range(n)
     ]
     out: list[dict[str, Any] | None] = [None] * n
