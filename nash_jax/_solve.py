@@ -90,7 +90,8 @@ def _newton_round(game, options: SolverOptions, active, x0, t0, y, budget):
             shooting, y_lane, x, t, options.newton(), options.round_iterations, b
         )
         done = sol.result == optx.RESULTS.successful
-        return sol.value, done, sol.stats["num_steps"]
+        diverged = sol.result == optx.RESULTS.nonlinear_divergence
+        return sol.value, done | diverged, sol.stats["num_steps"]
 
     return jax.vmap(lane)(x0, t0, y, budget)
 
@@ -185,11 +186,11 @@ def _put(tree, index, values):
 
 
 def _run_newton(game, options, active, x0, t0, y, slots, progress):
-    """Continuous batching: `slots` lanes per compiled round; a lane that converges or uses
-    up `max_iterations` leaves its slot, and the next pending lane takes it."""
+    """Continuous batching: `slots` lanes per compiled round; a lane that converges,
+    diverges (non-finite residual) or uses up `max_iterations` leaves its slot, and the next
+    pending lane takes it. Returns the final unknowns and iteration counts of all lanes."""
     total = x0.shape[0]
     y = jax.tree.map(np.array, y)
-    converged = np.zeros(total, dtype=bool)
     iterations = np.zeros(total, dtype=np.int64)
     pending = list(range(total))[::-1]
     slot_lane = np.full(slots, -1)
@@ -202,22 +203,21 @@ def _run_newton(game, options, active, x0, t0, y, slots, progress):
         live = np.flatnonzero(slot_lane >= 0)
         # idle slots recompute a live lane; their results are dropped
         lanes = np.where(slot_lane >= 0, slot_lane, slot_lane[live[0]])
-        y_new, done, steps = _newton_round(
+        y_new, stopped, steps = _newton_round(
             game, options, active, jnp.asarray(x0[lanes]), jnp.asarray(t0[lanes]),
             jax.tree.map(lambda a: jnp.asarray(a[lanes]), y),
             jnp.asarray(options.max_iterations - iterations[lanes]),
         )
-        y_new, done, steps = jax.tree.map(np.asarray, (y_new, done, steps))
+        y_new, stopped, steps = jax.tree.map(np.asarray, (y_new, stopped, steps))
         ids = slot_lane[live]
         _put(y, ids, _take(y_new, live))
         iterations[ids] += steps[live]
-        converged[ids] = done[live]
-        retire = done[live] | (iterations[ids] >= options.max_iterations)
+        retire = stopped[live] | (iterations[ids] >= options.max_iterations)
         slot_lane[live[retire]] = -1
         finished += int(np.sum(retire))
         if progress is not None:
             progress(finished, total)
-    return y, converged, iterations
+    return y, iterations
 
 
 def _check_inputs(game: AbstractGame, x0, t0, guesses):
@@ -336,7 +336,7 @@ def solve(
             lambda a, b, c: _initial_unknowns(game, options, active, a, b, c),
             slots, *args, lane_u[lanes],
         )  # fmt: skip
-        y_tier, _, its = _run_newton(
+        y_tier, its = _run_newton(
             game, options, active, *args, y_tier, slots, progress
         )
         v, r = _map_batches(
