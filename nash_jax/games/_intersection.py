@@ -82,13 +82,15 @@ class IntersectionGame(AbstractGame):
             first = jnp.asarray([(5, -5), (-5, 5)], dtype=dtype)
             rest = jnp.asarray([(0, 0), (10, -5), (-5, 10), (5, 5), (-5, -5)], dtype=dtype)
             return first, rest
-        # One player goes first while the others brake, for each player; then everyone
-        # cruises, or one player brakes while the others speed up.
+        # Everyone cruises, or one player brakes while the others speed up; then one
+        # player goes first while the others brake, for each player. (Measured on the two
+        # three-player states of tests/test_three_players.py: the second family converged
+        # on neither, the first on both.)
         P = self.n_players
-        first = jnp.stack([jnp.full(P, -5.0).at[i].set(5.0) for i in range(P)])
-        rest = jnp.stack(
+        first = jnp.stack(
             [jnp.zeros(P)] + [jnp.full(P, 5.0).at[i].set(-5.0) for i in range(P)]
         )
+        rest = jnp.stack([jnp.full(P, -5.0).at[i].set(5.0) for i in range(P)])
         clip = lambda u: jnp.clip(u, self.control_lower, self.control_upper).astype(dtype)  # noqa: E731
         return clip(first), clip(rest)
 
