@@ -19,6 +19,7 @@ from ._game import AbstractGame as AbstractGame
 from ._guesses import constant_control_guess as constant_control_guess
 from ._integrate import RK4 as RK4
 from ._pmp import (
+    active_components as active_components,
     costate_dynamics as costate_dynamics,
     equilibrium_controls as equilibrium_controls,
     hamiltonians as hamiltonians,
