@@ -36,6 +36,11 @@ from .games._intersection import (
     IntersectionGame as IntersectionGame,
     intersection as intersection,
 )
+from ._sampling import latin_hypercube as latin_hypercube
+from .data import (
+    equilibria_on_grid as equilibria_on_grid,
+    generate_dataset as generate_dataset,
+    load_dataset as load_dataset,
+)
 
 __version__ = "0.1.0"
-from ._sampling import latin_hypercube as latin_hypercube

@@ -1,0 +1,30 @@
+"""Equilibrium datasets (SPEC.md: Data and evaluation; docs/DATASETS.md).
+
+- `equilibria_on_grid`, `cost_to_go`, `default_times`, `collisions`: samples of solved
+  equilibria on the paper's time grid `T0`.
+- `generate_dataset`, `load_dataset`, `SplitSpec`, `paper_splits`: named splits stored
+  as hashed, resumable `.npz` shards plus a JSON manifest.
+"""
+
+from ._dataset import (
+    COLLISION as COLLISION,
+    FORMAT as FORMAT,
+    KEPT as KEPT,
+    NOT_CONVERGED as NOT_CONVERGED,
+    PAPER_SEEDS as PAPER_SEEDS,
+    STATUS_NAMES as STATUS_NAMES,
+    SURPLUS as SURPLUS,
+    Dataset as Dataset,
+    SplitSpec as SplitSpec,
+    generate_dataset as generate_dataset,
+    load_dataset as load_dataset,
+    paper_splits as paper_splits,
+    round_seed as round_seed,
+)
+from ._grid import (
+    GridSamples as GridSamples,
+    collisions as collisions,
+    cost_to_go as cost_to_go,
+    default_times as default_times,
+    equilibria_on_grid as equilibria_on_grid,
+)
