@@ -54,7 +54,7 @@ def _parser() -> argparse.ArgumentParser:
         "game of the paper's case study, solved in batches with JAX.",
     )
     parser.add_argument("--version", action="version", version=f"nash_jax {__version__}")
-    sub = parser.add_subparsers(dest="command", required=True, metavar="{solve,plot}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="{solve,plot,data}")
 
     s = sub.add_parser(
         "solve",
@@ -86,6 +86,29 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--color-by", choices=("first", "guess"), default="first",
                    help="colour by which player clears the zone first (default) or by "
                    "the winning initial guess")  # fmt: skip
+    d = sub.add_parser(
+        "data",
+        help="build an equilibrium dataset (the paper's splits), or `data inspect DIR`",
+        description="`nash-jax data --out DIR`: solve the paper's four splits (train 1573, "
+        "acquisition 1000, test 575 collision-free, validation 400; docs/DATASETS.md) and "
+        "store them as hashed shards plus a manifest; rerunning the same command resumes. "
+        "`nash-jax data inspect DIR`: check a dataset and print its counts.",
+    )
+    d.add_argument("words", nargs="*", metavar="inspect DIR",
+                   help="`inspect DIR` to check and summarise an existing dataset")  # fmt: skip
+    d.add_argument("--out", type=Path, default=None, help="dataset directory to build")
+    d.add_argument("--split", choices=("train", "acquisition", "test", "validation"),
+                   action="append", default=None,
+                   help="build only this split (repeatable; default all four)")  # fmt: skip
+    d.add_argument("--n", type=_positive_int, default=None,
+                   help="size of every selected split (default the paper's)")  # fmt: skip
+    d.add_argument("--seed", type=int, default=None,
+                   help="seed of every selected split (default its own, PAPER_SEEDS)")  # fmt: skip
+    d.add_argument("--shard-size", type=_positive_int, default=256,
+                   help="states per shard (default 256)")  # fmt: skip
+    d.add_argument("--batch-size", type=_positive_int, default=512,
+                   help="`batch_size` of nash_jax.solve (default 512)")  # fmt: skip
+    d.add_argument("--no-progress", action="store_true", help="no progress bar")
     return parser
 
 
@@ -225,6 +248,86 @@ def _plot(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _data(args: argparse.Namespace) -> int:
+    from tqdm.auto import tqdm
+
+    import nash_jax
+    from nash_jax.data import _dataset
+
+    if args.words:
+        if len(args.words) != 2 or args.words[0] != "inspect":
+            raise _UsageError(f"expected `data inspect DIR` or `data --out DIR`, got {args.words}")
+        return _data_inspect(Path(args.words[1]))
+    if args.out is None:
+        raise _UsageError("--out DIR is required to build a dataset")
+    splits = _dataset.paper_splits()
+    if args.split:
+        splits = tuple(s for s in splits if s.name in args.split)
+    if args.n is not None or args.seed is not None:
+        splits = tuple(
+            _dataset.SplitSpec(
+                s.name, args.n or s.size, s.seed if args.seed is None else args.seed,
+                s.reject_collisions, s.fill,
+            )
+            for s in splits
+        )  # fmt: skip
+    total = sum(s.size for s in splits)
+    print(f"nash-jax data: {', '.join(f'{s.name} {s.size} (seed {s.seed})' for s in splits)} "
+          f"-> {args.out}", flush=True)  # fmt: skip
+    bar = tqdm(total=total, unit="state", desc="data", disable=args.no_progress,
+               file=sys.stderr, dynamic_ncols=True)  # fmt: skip
+    counts = {"solved": 0, "failed": 0, "collided": 0}
+    start = time.perf_counter()
+
+    def progress(entry: dict) -> None:
+        counts["solved"] += entry["count"]
+        counts["failed"] += entry["failed"]
+        counts["collided"] += entry["collided"]
+        bar.set_postfix(failed=counts["failed"], collided=counts["collided"], refresh=False)
+        # candidates beyond a split's size (test-split top-ups) may overfill the bar's total
+        bar.update(min(entry["count"], bar.total - bar.n))
+
+    try:
+        manifest = nash_jax.generate_dataset(
+            args.out, nash_jax.intersection(), splits, batch_size=args.batch_size,
+            shard_size=args.shard_size, progress=progress,
+        )  # fmt: skip
+    except ValueError as e:
+        raise _UsageError(str(e)) from None
+    finally:
+        bar.close()
+    wall = time.perf_counter() - start
+    print(f"wall time: {wall:.1f} s for {counts['solved']} solved candidate states "
+          f"({counts['solved'] / wall:.2f} states/s, resumed shards included)")  # fmt: skip
+    _print_manifest_summary(manifest)
+    return EXIT_OK
+
+
+def _print_manifest_summary(manifest: dict) -> None:
+    print(f"{'split':<12}{'requested':>10}{'kept':>7}{'failed':>8}{'collided':>10}"
+          f"{'surplus':>9}{'failure %':>11}")  # fmt: skip
+    for name, r in manifest["splits"].items():
+        rate = 100.0 * r["failed"] / max(r["candidates"], 1)
+        print(f"{name:<12}{r['requested']:>10}{r['kept']:>7}{r['failed']:>8}"
+              f"{r['collided']:>10}{r['surplus']:>9}{rate:>10.2f}%")  # fmt: skip
+        for x0 in r["failed_x0"]:
+            print(f"  not converged: x0 = {x0}")
+
+
+def _data_inspect(path: Path) -> int:
+    import nash_jax
+    from nash_jax.data import _dataset
+
+    try:
+        nash_jax.load_dataset(path)  # verifies every shard's hash and the counts
+        manifest = _dataset._read_manifest(path)
+    except (ValueError, FileNotFoundError) as e:
+        raise _UsageError(str(e)) from None
+    print(f"{path}: dataset {manifest['format']}, every shard's SHA-256 verified")
+    _print_manifest_summary(manifest)
+    return EXIT_OK
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the `nash-jax` command line.
 
@@ -243,6 +346,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         if args.command == "solve":
             return _solve(args)
+        if args.command == "data":
+            return _data(args)
         return _plot(args)
     except _UsageError as e:
         print(f"nash-jax {args.command}: error: {e}", file=sys.stderr)

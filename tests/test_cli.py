@@ -136,3 +136,25 @@ def test_progress_maps_any_unit_to_states():
     bar.finish()
     assert bar.states == 4
     bar.close()
+
+
+def test_data_builds_resumes_and_inspects(tmp_path, capsys):
+    """`nash-jax data` builds the four named splits (tiny sizes), a rerun of the same
+    command skips every shard and leaves the files byte-identical, and `data inspect`
+    verifies the hashes and prints each split's counts; a bad word exits 2."""
+    out = tmp_path / "ds"
+    argv = ["data", "--out", str(out), "--n", "3", "--shard-size", "2", "--batch-size", "14",
+            "--no-progress"]  # fmt: skip
+    assert main(argv) == 0
+    first = {p.name: p.read_bytes() for p in out.iterdir()}
+    assert {"manifest.json", "train-00000.npz", "test-00000.npz"} <= set(first)
+    assert main(argv) == 0
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == first
+    capsys.readouterr()
+    assert main(["data", "inspect", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "SHA-256 verified" in printed
+    for split in ("train", "acquisition", "test", "validation"):
+        assert any(line.split()[:3] == [split, "3", "3"] for line in printed.splitlines())
+    assert main(["data", "frobnicate", str(out)]) == 2
+    assert main(["data"]) == 2

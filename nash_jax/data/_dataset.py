@@ -297,6 +297,7 @@ def generate_dataset(
     batch_size: int | None = 512,
     shard_size: int = 256,
     log: Callable[[str], None] | None = None,
+    progress: Callable[[dict], None] | None = None,
 ) -> dict:
     """Solve the equilibria of every split's Latin-hypercube states at `t0 = 0` and store
     them, with their samples on `times`, as shards plus a manifest in the directory `path`.
@@ -322,6 +323,9 @@ def generate_dataset(
     - `options`, `batch_size`: passed to `nash_jax.solve`.
     - `shard_size`: states per shard, `>= 1`.
     - `log`: optional callback for one line of progress per shard.
+    - `progress`: optional callback, after each shard, with that shard's manifest entry
+      (`split`, `count`, `kept`, `failed`, `collided`, `surplus`, ...) and `skipped`
+      (whether it was already present).
 
     **Returns:** the manifest (as written to `manifest.json`).
 
@@ -442,6 +446,8 @@ def generate_dataset(
                     record[key] += v
                 record["failed_x0"] += x0[status == NOT_CONVERGED].tolist()
                 _write_manifest(root, manifest)
+                if progress is not None:
+                    progress({**record["shards"][-1], "skipped": action.startswith("present")})
                 say(
                     f"{plan['file']}: {action}; {spec.name} kept {record['kept']}/{spec.size} "
                     f"(failed {record['failed']}, collided {record['collided']})"
