@@ -28,3 +28,11 @@ from ._grid import (
     default_times as default_times,
     equilibria_on_grid as equilibria_on_grid,
 )
+from ._structure import (
+    CostateStructure as CostateStructure,
+    fit_costate_structure as fit_costate_structure,
+    interaction_type as interaction_type,
+    reconstruct_controls as reconstruct_controls,
+    reconstruct_costate as reconstruct_costate,
+    structure_report as structure_report,
+)
