@@ -76,7 +76,8 @@ class IntersectionGame(AbstractGame):
         if self.n_players == 2:
             # SPEC.md's seven constant-acceleration guesses, in two tiers. "Player 1 goes
             # first" and "player 2 goes first" found the lowest-cost equilibrium of all
-            # seven on 128 of 128 Latin-hypercube states of X0 (docs/SOLVER.md); the other
+            # seven on 127 of 128 Latin-hypercube states of X0
+            # (benchmarks/guess_calibration.py, docs/SOLVER.md); the other
             # five (both cruise, hard pass, both speed up or slow down) run only for the
             # states where neither of those converged.
             first = jnp.asarray([(5, -5), (-5, 5)], dtype=dtype)

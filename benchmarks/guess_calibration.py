@@ -1,0 +1,56 @@
+"""Which of the seven guesses find each state's lowest-cost equilibrium (docs/SOLVER.md).
+
+    python benchmarks/guess_calibration.py [--n 128] [--seed 3]
+
+Solves `--n` Latin-hypercube states of X0 with all seven of the intersection game's guesses
+as ONE tier (every guess runs on every state), then prints per guess how often it converged
+and how often it found the lowest `V_1 + V_2` of all seven (within 0.1 %), the best subset of
+each size, and the Newton work (lane-iterations per state) of the two-guess first tier.
+Writes `benchmarks/results/guess_calibration.json`.
+"""
+
+import argparse
+import itertools
+import json
+from pathlib import Path
+
+import numpy as np
+
+import nash_jax  # first: it sets XLA flags before JAX starts its backend
+
+
+def main() -> None:
+    p = argparse.ArgumentParser()
+    p.add_argument("--n", type=int, default=128)
+    p.add_argument("--seed", type=int, default=3)
+    p.add_argument("--out", type=Path, default=Path("benchmarks/results/guess_calibration.json"))
+    args = p.parse_args()
+    game = nash_jax.intersection()
+    seven = np.concatenate([np.asarray(t) for t in game.guess_controls()])
+    x0 = nash_jax.latin_hypercube(game, args.n, seed=args.seed)
+    eq = nash_jax.solve(game, x0, guesses=seven)
+    totals = np.asarray(eq.guess_values).sum(-1)
+    its = np.asarray(eq.guess_iterations)
+    best = np.nanmin(totals, axis=1)
+    hit = np.abs(totals - best[:, None]) <= 1e-3 * np.abs(best[:, None])
+    report = {
+        "command": f"python benchmarks/guess_calibration.py --n {args.n} --seed {args.seed}",
+        "guesses": seven.tolist(),
+        "states_converged": int(np.asarray(eq.converged).sum()),
+        "per_guess_converged_rate": np.asarray(eq.guess_converged).mean(0).tolist(),
+        "per_guess_best_hits": hit.sum(0).tolist(),
+        "best_subset_per_size": {},
+        "lane_iterations_per_state_all_seven": float(its.sum() / args.n),
+        "lane_iterations_per_state_first_two": float(its[:, :2].sum() / args.n),
+        "states_best_found_by_first_two": int(hit[:, :2].any(1).sum()),
+    }
+    for k in range(1, len(seven) + 1):
+        subset = max(itertools.combinations(range(len(seven)), k),
+                     key=lambda c: hit[:, c].any(1).sum())  # fmt: skip
+        report["best_subset_per_size"][k] = [list(subset), int(hit[:, subset].any(1).sum())]
+    print(json.dumps(report, indent=1))
+    args.out.write_text(json.dumps(report, indent=1))
+
+
+if __name__ == "__main__":
+    main()
