@@ -9,6 +9,7 @@ and still exits 0.
 """
 
 import argparse
+import importlib
 import json
 import sys
 import time
@@ -19,6 +20,11 @@ import numpy as np
 
 EXIT_OK = 0
 EXIT_USAGE = 2
+
+
+_EXTENSIONS = ("nash_jax.learn._cli", "nash_jax._cli_experiment")
+"""Modules adding subcommands: each has `register(subparsers)`, which adds its parsers and
+sets `handler=` (a function `(args) -> exit code`) as each parser's default."""
 
 
 class _UsageError(Exception):
@@ -54,7 +60,7 @@ def _parser() -> argparse.ArgumentParser:
         "game of the paper's case study, solved in batches with JAX.",
     )
     parser.add_argument("--version", action="version", version=f"nash_jax {__version__}")
-    sub = parser.add_subparsers(dest="command", required=True, metavar="{solve,plot,data}")
+    sub = parser.add_subparsers(dest="command", required=True)
 
     s = sub.add_parser(
         "solve",
@@ -109,6 +115,8 @@ def _parser() -> argparse.ArgumentParser:
     d.add_argument("--batch-size", type=_positive_int, default=512,
                    help="`batch_size` of nash_jax.solve (default 512)")  # fmt: skip
     d.add_argument("--no-progress", action="store_true", help="no progress bar")
+    for module in _EXTENSIONS:
+        importlib.import_module(module).register(sub)
     return parser
 
 
@@ -348,7 +356,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _solve(args)
         if args.command == "data":
             return _data(args)
-        return _plot(args)
+        if args.command == "plot":
+            return _plot(args)
+        return args.handler(args)
     except _UsageError as e:
         print(f"nash-jax {args.command}: error: {e}", file=sys.stderr)
         return EXIT_USAGE

@@ -1,0 +1,1 @@
+"""Learning equilibrium policies (SPEC.md: Data and evaluation; docs/LEARNING.md)."""
