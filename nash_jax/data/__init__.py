@@ -34,5 +34,7 @@ from ._structure import (
     interaction_type as interaction_type,
     reconstruct_controls as reconstruct_controls,
     reconstruct_costate as reconstruct_costate,
+    restrict_structure as restrict_structure,
     structure_report as structure_report,
+    trajectory_structure as trajectory_structure,
 )

@@ -395,3 +395,50 @@ def structure_report(
         types = structure.interaction_types()[mask]
         out["types"] = {INTERACTION_NAMES[k]: int(np.sum(types == k)) for k in INTERACTION_NAMES}
     return out
+
+
+def restrict_structure(y, t, horizon: float) -> np.ndarray:
+    """The structure of the same co-state trajectory restricted to `[t, T]`: the target
+    of a sample taken at time `t` of a trajectory with structure `y`.
+
+    On `s >= t` the reconstruction is unchanged by `t_in -> max(t_in, t)`; a step that has
+    ended by `t` (`t_out <= t`) is no interaction from `t` on (`q = 0`, `t_in = t_out = T`).
+
+    **Arguments:**
+    - `y`: `(..., P, 4)` rows `(lambda_i[v_i](T), t_in_i, t_out_i, q_i)`.
+    - `t`: sample times, broadcasting with `y[..., 0, 0]` (e.g. `(N, S)` against
+      `y (N, 1, P, 4)`).
+    - `horizon`: the game's `T`.
+
+    **Returns:** `(..., P, 4)`, the restricted structures.
+    """
+    y = np.array(_as_y(y), dtype=float)
+    t = np.asarray(t, dtype=float)[..., None]
+    lam_T, t_in, t_out, q = (y[..., j] for j in range(4))
+    lam_T, t_in, t_out, q, t = np.broadcast_arrays(lam_T, t_in, t_out, q, t)
+    over = t_out <= t
+    return np.stack(
+        [
+            lam_T,
+            np.where(over, horizon, np.maximum(t_in, t)),
+            np.where(over, horizon, t_out),
+            np.where(over, 0.0, q),
+        ],
+        axis=-1,
+    )
+
+
+def trajectory_structure(split: dict, game: AbstractGame) -> np.ndarray:
+    """The fitted structure `y (N, P, 4)` of a loaded split's trajectories: the stored
+    `structure_y` where the shards hold it, else `fit_costate_structure` on the split's
+    `ts`, `costates` (about 10 ms per trajectory on the 2-core CPU).
+
+    **Arguments:**
+    - `split`: a split of `load_dataset` (`ds["train"]`).
+    - `game`: the intersection game.
+
+    **Returns:** `(N, P, 4)`.
+    """
+    if "structure_y" in split:
+        return np.asarray(split["structure_y"], dtype=float)
+    return fit_costate_structure(split["ts"], split["costates"], None, game).y
