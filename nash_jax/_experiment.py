@@ -110,6 +110,11 @@ def _write_json(path: Path, obj) -> None:
     _atomic_write(path, (json.dumps(obj, indent=1, sort_keys=True) + "\n").encode())
 
 
+def _save_models(path: Path, models, metadata: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    save_models(path, models, metadata=metadata)
+
+
 def _unit_path(out: Path, method: str, size: int) -> Path:
     return out / "results" / f"{method}-{size:04d}.json"
 
@@ -182,14 +187,14 @@ def _static_unit(out: Path, ctx: _Context, config: ExperimentConfig, method: str
     models = make_models(KIND[method], ctx.game, sets, keys)
     models, history = train_many(models, sets, ctx.validation, config.train_options,
                                  progress=_progress(log, f"{method} {size}"))  # fmt: skip
-    save_models(out / "models" / f"{method}-{size:04d}.eqx", models, metadata={"method": method, "size": size})
+    _save_models(out / "models" / f"{method}-{size:04d}.eqx", models, {"method": method, "size": size})
     record = _evaluate(models, ctx, history, sets.weight.sum(axis=1), time.perf_counter() - t)
     _write_json(_unit_path(out, method, size), {"method": method, "size": size, **record})
 
 
 def _save_active(out: Path, models, state: _active.ActiveState) -> None:
     k = state.iteration
-    save_models(out / "active" / f"iter-{k:03d}.eqx", models, metadata={"iteration": k})
+    _save_models(out / "active" / f"iter-{k:03d}.eqx", models, {"iteration": k})
     arrays = {"iteration": np.asarray(k), "pool": state.pool, "solutions": state.solutions, "failed": state.failed}
     for r, (chosen, samples) in enumerate(zip(state.chosen, state.samples)):
         arrays[f"chosen/{r}"] = np.asarray(chosen, dtype=float).reshape(-1, 2)
@@ -223,9 +228,6 @@ def _load_active(out: Path, runs: int):
     return models, state
 
 
-_DENSE = ("ts", "states", "costates", "controls")
-
-
 def _active_chain(out: Path, ctx: _Context, config: ExperimentConfig, log) -> None:
     sizes = config.sizes
     n0 = sizes[0]
@@ -255,14 +257,13 @@ def _active_chain(out: Path, ctx: _Context, config: ExperimentConfig, log) -> No
                 seed=config.seed, capacity=capacity, options=config.active_options,
                 train_options=config.train_options, log=log,
             )  # fmt: skip
-            state.samples = [None if s is None else {k: v for k, v in s.items() if k not in _DENSE} for s in state.samples]
             _save_active(out, models, state)
             seconds += time.perf_counter() - t
             if state.iteration > 10 * len(ctx.pool_x0):
                 raise RuntimeError("active learning: no progress (every picked game failed to converge)")
         if not _unit_path(out, "active", target).exists():
             t = time.perf_counter()
-            save_models(out / "models" / f"active-{target:04d}.eqx", models, metadata={"method": "active", "size": target})
+            _save_models(out / "models" / f"active-{target:04d}.eqx", models, {"method": "active", "size": target})
             sets = _active.training_sets(initial_sets, state, ctx.game, ctx.times, capacity)
             record = _evaluate(models, ctx, history, sets.weight.sum(axis=1), seconds + time.perf_counter() - t)
             record["failed_solves"] = state.failed.tolist()

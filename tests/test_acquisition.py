@@ -82,7 +82,7 @@ def test_new_parameters_do_not_recompile(game) -> None:
     "x0, times, steps, match",
     [
         (np.zeros((2, 3)), np.zeros(2), 10, "x0 must have shape"),
-        (np.zeros(4), np.zeros(2), 10, "x0 must have shape"),
+        (np.zeros(4), np.zeros(2), 10, r"x0 must have shape \(C, 4\)"),
         (np.zeros((2, 4)), np.zeros((2, 2)), 10, "times must have shape"),
         (np.full((2, 4), np.nan), np.zeros(2), 10, "finite"),
         (np.zeros((2, 4)), np.array([-0.1]), 10, ">= 0"),

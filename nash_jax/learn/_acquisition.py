@@ -138,6 +138,25 @@ def _scores(predict_structure, game, x0, times, steps):
     return jnp.where(times[None, :] < game.horizon, scores, -jnp.inf)
 
 
+def _checked(game, x0, times, steps, batch_dims):
+    dtype = jnp.result_type(game.horizon)
+    x0 = jnp.asarray(x0, dtype)
+    times = jnp.asarray(times, dtype)
+    lead = ("R", "C")[-batch_dims:] if batch_dims == 1 else ("R", "C")
+    want = f"({', '.join(lead)}, {game.state_dim})"
+    if x0.ndim != batch_dims + 1 or x0.shape[-1] != game.state_dim:
+        raise ValueError(f"acquisition_scores: x0 must have shape {want}, got {x0.shape}")
+    if times.ndim != 1:
+        raise ValueError(f"acquisition_scores: times must have shape (S,), got {times.shape}")
+    if not (bool(jnp.all(jnp.isfinite(x0))) and bool(jnp.all(jnp.isfinite(times)))):
+        raise ValueError("acquisition_scores: x0 and times must be finite")
+    if bool(jnp.any(times < 0)):
+        raise ValueError("acquisition_scores: times must be >= 0")
+    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
+        raise ValueError(f"acquisition_scores: steps must be an integer >= 1, got {steps!r}")
+    return x0, times
+
+
 def acquisition_scores(
     predict_structure: Callable,
     game: AbstractGame,
@@ -160,17 +179,31 @@ def acquisition_scores(
 
     **Returns:** scores `(C, S)`, higher = less PMP-compliant.
     """
-    dtype = jnp.result_type(game.horizon)
-    x0 = jnp.asarray(x0, dtype)
-    times = jnp.asarray(times, dtype)
-    if x0.ndim != 2 or x0.shape[1] != game.state_dim:
-        raise ValueError(f"acquisition_scores: x0 must have shape (C, {game.state_dim}), got {x0.shape}")
-    if times.ndim != 1:
-        raise ValueError(f"acquisition_scores: times must have shape (S,), got {times.shape}")
-    if not (bool(jnp.all(jnp.isfinite(x0))) and bool(jnp.all(jnp.isfinite(times)))):
-        raise ValueError("acquisition_scores: x0 and times must be finite")
-    if bool(jnp.any(times < 0)):
-        raise ValueError("acquisition_scores: times must be >= 0")
-    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
-        raise ValueError(f"acquisition_scores: steps must be an integer >= 1, got {steps!r}")
+    x0, times = _checked(game, x0, times, steps, 1)
     return _scores(predict_structure, game, x0, times, steps)
+
+
+@eqx.filter_jit
+def _scores_many(models, game, x0, times, steps):
+    return eqx.filter_vmap(lambda m, x: _scores(m.structure, game, x, times, steps))(models, x0)
+
+
+def acquisition_scores_many(
+    models,
+    game: AbstractGame,
+    x0: Float[ArrayLike, "runs candidates state"],
+    times: Float[ArrayLike, " times"],
+    steps: int = DEFAULT_STEPS,
+) -> Float[Array, "runs candidates times"]:
+    """`acquisition_scores` of `R` stacked co-state networks, each on its own candidates,
+    in one compiled call.
+
+    **Arguments:**
+    - `models`: `R` stacked models with a `structure(x, t)` method (`CostateNetwork`).
+    - `game`, `times`, `steps`: as `acquisition_scores`.
+    - `x0`: `(R, C, n)`, run `r`'s candidates `x0[r]`.
+
+    **Returns:** `(R, C, S)`.
+    """
+    x0, times = _checked(game, x0, times, steps, 2)
+    return _scores_many(models, game, x0, times, steps)

@@ -23,7 +23,6 @@ budget 100 started from 50 trajectories ends with 50 solutions of its own choosi
 
 import dataclasses
 
-import equinox as eqx
 import jax
 import numpy as np
 
@@ -31,7 +30,7 @@ from .._game import AbstractGame
 from .._solve import SolverOptions, solve
 from ..data._grid import cost_to_go
 from ..data._structure import fit_costate_structure, trajectory_structure
-from ._acquisition import DEFAULT_STEPS, acquisition_scores
+from ._acquisition import DEFAULT_STEPS, acquisition_scores_many
 from ._samples import TrainingSet, concatenate_sets, stack_sets, training_set
 from ._train import TrainOptions, train_many
 
@@ -63,6 +62,11 @@ class ActiveOptions:
                 f"ActiveOptions: `picks + spare` ({self.picks + self.spare}) must be <= "
                 f"`candidates` ({self.candidates})"
             )
+
+
+DENSE_FIELDS = ("ts", "states", "costates", "controls")
+"""Fields of `interpolated_samples` a run's kept samples drop once the structure is fitted
+(the training sets need only the samples on `times` and `structure_y`)."""
 
 
 def interpolated_samples(eq, game: AbstractGame, times) -> dict[str, np.ndarray]:
@@ -123,8 +127,9 @@ class ActiveState:
     - `solutions (R,)`: BVP solutions in each run's training set (initial ones included).
     - `failed (R,)`: picked games whose solve did not converge.
     - `chosen`: per run, a list of `(pool index, t0)` of the kept games, in order.
-    - `samples`: per run, the split-like dict of its kept games (`interpolated_samples`),
-      or `None` before the first.
+    - `samples`: per run, the split-like dict of its kept games (`interpolated_samples`
+      with the fitted `structure_y` and without `DENSE_FIELDS`), or `None` before the
+      first.
     """
 
     iteration: int
@@ -145,11 +150,6 @@ def initial_state(runs: int, pool_size: int, initial_solutions) -> ActiveState:
         chosen=[[] for _ in range(runs)],
         samples=[None] * runs,
     )
-
-
-def _score_all(models, game, x0, times, steps):
-    """Scores `(R, C, S)` of each run's candidates `x0 (R, C, n)`, one compiled call."""
-    return eqx.filter_vmap(lambda m, x: acquisition_scores(m.structure, game, x, times, steps))(models, x0)
 
 
 def _merge(a: dict | None, b: dict) -> dict:
@@ -210,7 +210,7 @@ def active_iteration(
             )
         rng = np.random.default_rng([seed, r, state.iteration])
         draws[r] = rng.choice(left, size=C, replace=False)
-    scores = np.asarray(_score_all(models, game, pool_x0[draws], times, options.steps))  # (R, C, S)
+    scores = np.asarray(acquisition_scores_many(models, game, pool_x0[draws], times, options.steps))  # (R, C, S)
     best_t = np.argmax(scores, axis=2)  # (R, C)
     best = np.take_along_axis(scores, best_t[..., None], 2)[..., 0]
     order = np.argsort(-best, axis=1, kind="stable")
@@ -220,11 +220,12 @@ def active_iteration(
         games += [(r, int(draws[r, c]), float(times[best_t[r, c]])) for c in take]
     x0 = pool_x0[[g[1] for g in games]]
     t0 = np.asarray([g[2] for g in games])
-    eq = solve(game, x0, t0, options=solver_options)
+    eq = solve(game, x0, t0, options=solver_options or SolverOptions())
     fresh = interpolated_samples(eq, game, times)
     converged = fresh["converged"]
     # fitted once here, so retraining never refits (trajectory_structure reads it)
     fresh["structure_y"] = fit_costate_structure(fresh["ts"], fresh["costates"], None, game).y
+    fresh = {k: v for k, v in fresh.items() if k not in DENSE_FIELDS}
 
     pool = state.pool.copy()
     solutions = state.solutions.copy()
