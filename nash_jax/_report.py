@@ -128,6 +128,7 @@ def plot_trajectory_panels(panels, zone, path: Path) -> None:
         states = np.asarray(states)
         collided = np.asarray(collided, bool)
         ax.add_patch(Rectangle((lo, lo), hi - lo, hi - lo, color="0.8", zorder=0))
+        ax.add_patch(Rectangle((lo, lo), hi - lo, hi - lo, fill=False, edgecolor="k", lw=0.8, zorder=3))
         for i in np.flatnonzero(~collided):
             ax.plot(states[i, :, 0], states[i, :, 2], color="tab:blue", lw=0.4, alpha=0.35)
         for i in np.flatnonzero(collided):

@@ -1,0 +1,71 @@
+"""Speed of the PMP-compliance acquisition (issue 5: <= 50 ms for 50 candidates x 31 start
+times after compilation, on the CPU).
+
+    python benchmarks/acquisition_speed.py [--candidates 50] [--repeats 30] [--runs 20]
+
+Scores `--candidates` Latin-hypercube states of X0 at every time of T0 (31 start times)
+with a freshly initialised co-state network (the cost does not depend on the weights):
+one model (`acquisition_scores`) and `--runs` stacked models at once
+(`acquisition_scores_many`, as the active learner calls it). Prints and writes
+`benchmarks/results/acquisition_speed.json`: compile time (first call) and the median /
+min of `--repeats` further calls.
+"""
+
+import argparse
+import json
+import platform
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+import nash_jax  # first: it sets XLA flags before JAX starts its backend
+from nash_jax import data
+from nash_jax.learn._acquisition import acquisition_scores, acquisition_scores_many
+from nash_jax.learn._models import make_model, stack_models
+
+
+def _time(fn, repeats):
+    t = time.perf_counter()
+    jax.block_until_ready(fn())
+    first = time.perf_counter() - t
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(fn())
+        times.append(time.perf_counter() - t)
+    return first, float(np.median(times)), float(np.min(times))
+
+
+def main() -> None:
+    p = argparse.ArgumentParser()
+    p.add_argument("--candidates", type=int, default=50)
+    p.add_argument("--repeats", type=int, default=30)
+    p.add_argument("--runs", type=int, default=20)
+    p.add_argument("--out", type=Path, default=Path("benchmarks/results/acquisition_speed.json"))
+    args = p.parse_args()
+    game = nash_jax.intersection()
+    times = data.default_times(game)
+    x0 = nash_jax.latin_hypercube(game, args.candidates, seed=0)
+    keys = jax.random.split(jax.random.key(0), args.runs)
+    models = [make_model("costate", game, None, k) for k in keys]
+    one = _time(lambda: acquisition_scores(models[0].structure, game, x0, times), args.repeats)
+    stacked = stack_models(models)
+    x0_many = np.broadcast_to(x0, (args.runs,) + x0.shape)
+    many = _time(lambda: acquisition_scores_many(stacked, game, x0_many, times), max(args.repeats // 5, 3))
+    report = {
+        "command": f"python benchmarks/acquisition_speed.py --candidates {args.candidates} --repeats {args.repeats} --runs {args.runs}",
+        "machine": f"{platform.machine()}, {jax.devices()[0].platform}, {jax.device_count()} device(s)",
+        "candidates": args.candidates,
+        "start_times": int(len(times)),
+        "one_model": {"first_call_s": one[0], "median_s": one[1], "min_s": one[2]},
+        f"{args.runs}_models": {"first_call_s": many[0], "median_s": many[1], "min_s": many[2]},
+    }
+    print(json.dumps(report, indent=1))
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(report, indent=1) + "\n")
+
+
+if __name__ == "__main__":
+    main()
