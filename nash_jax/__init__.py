@@ -42,5 +42,14 @@ from .data import (
     generate_dataset as generate_dataset,
     load_dataset as load_dataset,
 )
+from . import learn as learn
+from .learn import (
+    CostateNetwork as CostateNetwork,
+    ValueNetwork as ValueNetwork,
+    closed_loop as closed_loop,
+    train as train,
+    train_many as train_many,
+)
+from .learn._acquisition import acquisition_scores as acquisition_scores
 
 __version__ = "0.1.0"

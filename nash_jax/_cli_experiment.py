@@ -41,7 +41,7 @@ def register(sub) -> None:
 
     e = sub.add_parser(
         "experiment",
-        help="collision % and co-state error against training size (value / static / active)",
+        help="collision %% and co-state error against training size (value / static / active)",
         description="The paper's experiment (docs/RESULTS.md) on an existing dataset "
         "(`nash-jax data`); resumes from the last finished (method, size) unit.",
     )

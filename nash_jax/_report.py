@@ -87,7 +87,7 @@ def plot_collisions(summary: dict, path: Path) -> None:
     for r in rows:
         for key, color, dy in (("p_value_vs_static", "tab:green", 0.95), ("p_static_vs_active", "tab:orange", 0.87)):
             if key in r and np.isfinite(r[key]):
-                ax.text(r["size"], top * dy, f"{r[key]:.3f}", color=color, ha="center", fontsize=8,
+                ax.text(r["size"], top * dy, f"{r[key]:.2g}", color=color, ha="center", fontsize=8,
                         fontweight="bold" if r[key] < 0.05 else "normal")  # fmt: skip
     ax.set_xlabel("training data size (BVP solutions)")
     ax.set_ylabel("collision % (test set, closed loop)")

@@ -1,0 +1,264 @@
+"""Full-batch Adam with the paper's early stopping, compiled, for one run or many under
+`vmap` (SPEC.md: "Training: full batch, learning rate 0.01; early stop once 500 epochs with
+rising validation error have accumulated"; docs/LEARNING.md).
+
+One epoch is one Adam step on the whole (weighted) training set followed by the
+validation error of the new parameters. An epoch whose validation error is higher than the
+previous epoch's counts as rising; a run stops once `patience` rising epochs have
+accumulated (not necessarily consecutive) or after `max_epochs`, and returns the
+parameters with the lowest validation error seen (the initial ones count, as epoch 0).
+
+The epochs run inside `lax.scan` in compiled chunks of `chunk_epochs`; between chunks
+Python only reports progress and checks whether every run has stopped. Runs train together
+under `vmap`: a stopped run's state is frozen (`jnp.where`) while the others go on.
+"""
+
+import dataclasses
+from collections.abc import Callable
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from jaxtyping import Array, Bool, Float, Int
+
+from ._models import AbstractPolicyModel, model_count, stack_models, trainable_filter, unstack_models
+from ._normalisation import DTYPE
+from ._samples import TrainingSet, stack_sets
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainOptions:
+    """Training hyperparameters (defaults: the paper's where it gives them).
+
+    - `learning_rate`: Adam's step size (paper: 0.01).
+    - `max_epochs`: cap on the epochs of a run (>= 1).
+    - `patience`: accumulated rising-validation epochs that stop a run (paper: 500).
+    - `chunk_epochs`: epochs per compiled call (progress is reported between chunks).
+    - `trajectory_weight`: co-state network only: weight of the `lambda_v` trajectory term
+      next to the normalised-structure error (see `CostateNetwork.training_loss`).
+    """
+
+    learning_rate: float = 0.01
+    max_epochs: int = 20000
+    patience: int = 500
+    chunk_epochs: int = 100
+    trajectory_weight: float = 1.0
+
+    def __post_init__(self):
+        if not (np.isfinite(self.learning_rate) and self.learning_rate > 0):
+            raise ValueError(f"TrainOptions: `learning_rate` must be > 0, got {self.learning_rate!r}")
+        for name in ("max_epochs", "patience", "chunk_epochs"):
+            value = getattr(self, name)
+            if not isinstance(value, (int, np.integer)) or value < 1:
+                raise ValueError(f"TrainOptions: `{name}` must be an integer >= 1, got {value!r}")
+        if not (np.isfinite(self.trajectory_weight) and self.trajectory_weight >= 0):
+            raise ValueError(f"TrainOptions: `trajectory_weight` must be >= 0, got {self.trajectory_weight!r}")
+
+
+class TrainHistory(eqx.Module):
+    """Per run (leading run axis from `train_many`):
+
+    - `epochs`: epochs run (the stop epoch).
+    - `best_epoch`: epoch of the returned parameters (0: the initial ones).
+    - `best_validation`: their validation error.
+    - `rises`: rising-validation epochs accumulated at the stop.
+    - `stopped_early`: `rises` reached `patience` (else `max_epochs` ended the run).
+    - `train_loss (max_epochs,)`, `validation (max_epochs,)`: per epoch (entry `e - 1` for
+      epoch `e`; the training loss is that of the parameters before the epoch's step), NaN
+      after the stop.
+    """
+
+    epochs: Int[Array, ""]
+    best_epoch: Int[Array, ""]
+    best_validation: Float[Array, ""]
+    rises: Int[Array, ""]
+    stopped_early: Bool[Array, ""]
+    train_loss: Float[Array, " max_epochs"]
+    validation: Float[Array, " max_epochs"]
+
+
+class _State(eqx.Module):
+    params: AbstractPolicyModel  # the trainable arrays (None elsewhere)
+    best: AbstractPolicyModel
+    opt_state: optax.OptState
+    epoch: Int[Array, ""]
+    prev_validation: Float[Array, ""]
+    best_validation: Float[Array, ""]
+    best_epoch: Int[Array, ""]
+    rises: Int[Array, ""]
+    done: Bool[Array, ""]
+    train_loss: Float[Array, " max_epochs"]
+    validation: Float[Array, " max_epochs"]
+
+
+def training_loss(model: AbstractPolicyModel, train_set: TrainingSet, options: TrainOptions = TrainOptions()) -> Float[Array, ""]:
+    """The full-batch training loss of one model (`model.training_loss`)."""
+    return model.training_loss(train_set, options.trajectory_weight)
+
+
+def validation_error(model: AbstractPolicyModel, validation_set: TrainingSet) -> Float[Array, ""]:
+    """The early-stopping error of one model (`model.validation_error`): value network,
+    MSE of normalised values; co-state network, MSE of the `lambda_v` trajectories."""
+    return model.validation_error(validation_set)
+
+
+def _optimizer(options):
+    return optax.adam(options.learning_rate)
+
+
+def _init_one(model, validation_set, options):
+    params, frozen = eqx.partition(model, trainable_filter(model))
+    val = model.validation_error(validation_set).astype(DTYPE)
+    nan = jnp.full((options.max_epochs,), jnp.nan, DTYPE)
+    return _State(
+        params=params,
+        best=params,
+        opt_state=_optimizer(options).init(params),
+        epoch=jnp.asarray(0, jnp.int32),
+        prev_validation=val,
+        best_validation=val,
+        best_epoch=jnp.asarray(0, jnp.int32),
+        rises=jnp.asarray(0, jnp.int32),
+        done=jnp.asarray(False),
+        train_loss=nan,
+        validation=nan,
+    ), frozen
+
+
+def _chunk_one(state, frozen, train_set, validation_set, options):
+    optimizer = _optimizer(options)
+
+    def loss_fn(params):
+        return eqx.combine(params, frozen).training_loss(train_set, options.trajectory_weight)
+
+    def epoch(s, _):
+        loss, grads = eqx.filter_value_and_grad(loss_fn)(s.params)
+        updates, opt_state = optimizer.update(grads, s.opt_state, s.params)
+        params = eqx.apply_updates(s.params, updates)
+        val = eqx.combine(params, frozen).validation_error(validation_set).astype(DTYPE)
+        e = s.epoch + 1
+        rose = val > s.prev_validation
+        better = val < s.best_validation
+        rises = s.rises + rose.astype(jnp.int32)
+        new = _State(
+            params=params,
+            best=jax.tree.map(lambda a, b: jnp.where(better, a, b), params, s.best),
+            opt_state=opt_state,
+            epoch=e,
+            prev_validation=val,
+            best_validation=jnp.where(better, val, s.best_validation),
+            best_epoch=jnp.where(better, e, s.best_epoch),
+            rises=rises,
+            done=(rises >= options.patience) | (e >= options.max_epochs),
+            train_loss=s.train_loss.at[s.epoch].set(loss.astype(DTYPE)),
+            validation=s.validation.at[s.epoch].set(val),
+        )
+        active = ~s.done
+        kept = jax.tree.map(lambda a, b: jnp.where(active, a, b), new, s)
+        return kept, None
+
+    state, _ = jax.lax.scan(epoch, state, None, length=options.chunk_epochs)
+    return state
+
+
+@eqx.filter_jit
+def _init_many(models, validation_set, options):
+    return eqx.filter_vmap(lambda m: _init_one(m, validation_set, options))(models)
+
+
+@eqx.filter_jit
+def _chunk_many(state, frozen, train_sets, validation_set, options):
+    return eqx.filter_vmap(lambda s, f, d: _chunk_one(s, f, d, validation_set, options))(state, frozen, train_sets)
+
+
+def _check(models, train_sets, validation_set):
+    R = model_count(models)
+    if R is None:
+        raise ValueError("train_many: `models` must be stacked (stack_models / make_models)")
+    if train_sets.weight.ndim != 2 or train_sets.weight.shape[0] != R:
+        raise ValueError(
+            f"train_many: `train_sets` must be stacked with {R} runs (stack_sets), got weight shape "
+            f"{tuple(train_sets.weight.shape)}"
+        )
+    if validation_set.weight.ndim != 1:
+        raise ValueError("train_many: `validation_set` must be one unstacked set, shared by every run")
+    if not np.all(np.asarray(train_sets.count()) > 0):
+        raise ValueError("train_many: every training set needs at least one sample")
+    if not float(np.asarray(validation_set.count())) > 0:
+        raise ValueError("train_many: the validation set has no samples")
+
+
+ProgressFn = Callable[[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray], None]
+
+
+def train_many(
+    models: AbstractPolicyModel,
+    train_sets: TrainingSet,
+    validation_set: TrainingSet,
+    options: TrainOptions = TrainOptions(),
+    *,
+    progress: ProgressFn | None = None,
+) -> tuple[AbstractPolicyModel, TrainHistory]:
+    """Train `R` runs together under `vmap` (module docstring).
+
+    **Arguments:**
+    - `models`: `R` stacked initial models (`make_models`, `stack_models`; warm start:
+      previously trained ones). Their normalisation is kept.
+    - `train_sets`: `R` stacked training sets of one size (`stack_sets`).
+    - `validation_set`: one set shared by every run (`training_set(..., trajectories=True)`).
+    - `options`: `TrainOptions`.
+    - `progress`: optional `progress(epoch, train_loss (R,), validation (R,), rises (R,),
+      done (R,))`, called after every chunk with each run's latest figures.
+
+    **Returns:** `(models, history)`: the stacked best-validation models and a
+    `TrainHistory` with a leading run axis.
+    """
+    _check(models, train_sets, validation_set)
+    state, frozen = _init_many(models, validation_set, options)
+    while True:
+        state = _chunk_many(state, frozen, train_sets, validation_set, options)
+        done = np.asarray(state.done)
+        if progress is not None:
+            epochs = np.asarray(state.epoch)
+            last = np.maximum(epochs - 1, 0)
+            rows = np.arange(epochs.shape[0])
+            progress(int(epochs.max()), np.asarray(state.train_loss)[rows, last],
+                     np.asarray(state.validation)[rows, last], np.asarray(state.rises), done)  # fmt: skip
+        if done.all():
+            break
+    trained = eqx.combine(state.best, frozen)
+    history = TrainHistory(
+        epochs=state.epoch,
+        best_epoch=state.best_epoch,
+        best_validation=state.best_validation,
+        rises=state.rises,
+        stopped_early=state.rises >= options.patience,
+        train_loss=state.train_loss,
+        validation=state.validation,
+    )
+    return trained, history
+
+
+def train(
+    model: AbstractPolicyModel,
+    train_set: TrainingSet,
+    validation_set: TrainingSet,
+    options: TrainOptions = TrainOptions(),
+    *,
+    progress: ProgressFn | None = None,
+) -> tuple[AbstractPolicyModel, TrainHistory]:
+    """Train one model (`train_many` with one run).
+
+    **Arguments:** as `train_many`, for one unstacked `model` and `train_set`.
+
+    **Returns:** `(model, history)`, unstacked.
+    """
+    if model_count(model) is not None:
+        raise ValueError("train: `model` must be one unstacked model; use train_many for a stack")
+    if train_set.weight.ndim != 1:
+        raise ValueError("train: `train_set` must be one unstacked set; use train_many for a stack")
+    models, history = train_many(stack_models([model]), stack_sets([train_set]), validation_set, options,
+                                 progress=progress)  # fmt: skip
+    return unstack_models(models)[0], jax.tree.map(lambda a: a[0], history)

@@ -1,0 +1,107 @@
+"""`nash-jax train` and `nash-jax evaluate` (docs/LEARNING.md). The dataset is crafted
+(`synthetic_split`) and handed to the CLI through a patched `nash_jax.load_dataset`; its
+manifest names the game as `generate_dataset` records it."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from test_learn_models import TIMES, synthetic_split
+
+import nash_jax
+from nash_jax import cli
+from nash_jax._io import game_metadata
+from nash_jax.data import Dataset
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    game = nash_jax.intersection()
+    root = tmp_path_factory.mktemp("data")
+    manifest = {"format": "nash_jax.dataset/1", "config": {"game": json.loads(json.dumps(game_metadata(game)))}}
+    (root / "manifest.json").write_text(json.dumps(manifest))
+    splits = {
+        "train": synthetic_split(game, 16, seed=0),
+        "validation": synthetic_split(game, 4, seed=1),
+        "test": synthetic_split(game, 6, seed=2, late=0),
+    }
+    return root, Dataset(root, manifest, TIMES, splits)
+
+
+@pytest.fixture
+def patched(dataset, monkeypatch):
+    root, ds = dataset
+
+    def load(path, game=None, **kwargs):
+        from pathlib import Path
+
+        if Path(path) != root:
+            raise FileNotFoundError(f"no dataset at {path}")
+        assert game is not None and float(game.alpha) == ds.manifest["config"]["game"]["params"]["alpha"]
+        return ds
+
+    monkeypatch.setattr(nash_jax, "load_dataset", load)
+    return root
+
+
+@pytest.fixture(scope="module")
+def trained(dataset, tmp_path_factory):
+    root, ds = dataset
+    out = tmp_path_factory.mktemp("models")
+    mp = pytest.MonkeyPatch()
+    mp.setattr(nash_jax, "load_dataset", lambda path, game=None, **k: ds)
+    try:
+        code = cli.main(["train", "--data", str(root), "--model", "value", "--n-train", "5", "--runs", "2",
+                         "--out", str(out), "--max-epochs", "30", "--no-progress"])  # fmt: skip
+    finally:
+        mp.undo()
+    return code, out
+
+
+def test_train_writes_models_history_and_summary(trained) -> None:
+    code, out = trained
+    assert code == 0
+    summary = json.loads((out / "train.json").read_text())
+    assert summary["kind"] == "value" and summary["runs"] == 2
+    assert [r["epochs"] for r in summary["per_run"]] == [30, 30]
+    assert all(len(s) == 5 for s in summary["data"]["subsets"])
+    assert summary["data"]["subsets"][0] != summary["data"]["subsets"][1]
+    with np.load(out / "history.npz") as h:
+        assert h["validation"].shape == (2, 30) and np.all(np.isfinite(h["validation"]))
+    models, header = nash_jax.learn.load_models(out / "models.eqx", kind="value")
+    assert header["count"] == 2 and header["metadata"]["options"]["max_epochs"] == 30
+
+
+def test_evaluate_writes_json_and_figure(trained, patched, capsys) -> None:
+    _, out = trained
+    assert cli.main(["evaluate", "--model", str(out), "--data", str(patched)]) == 0
+    report = json.loads((out / "evaluation.json").read_text())
+    assert report["count"] == 2 and report["n_states"] == 6 and len(report["collision_percent"]) == 2
+    assert np.asarray(report["costate_mse"]["per_model"]).shape == (2, 2, 2)
+    assert all(0.0 <= p <= 100.0 for p in report["collision_percent"])
+    assert all(np.isfinite(report["min_gap_median_m"])) and report["kind"] == "value"
+    assert (out / "evaluation.png").stat().st_size > 1000
+    assert "collision %" in capsys.readouterr().out
+
+
+def test_bad_input_exits_2(trained, patched, tmp_path, capsys) -> None:
+    _, out = trained
+    assert cli.main(["train", "--help"]) == 0 and cli.main(["evaluate", "--help"]) == 0
+    capsys.readouterr()
+    base = ["train", "--data", str(patched), "--model", "value", "--out", str(tmp_path / "m")]
+    assert cli.main(base + ["--n-train", "99"]) == 2
+    assert "--n-train must be <= the train split's 16" in capsys.readouterr().err
+    assert cli.main(["train", "--data", str(tmp_path), "--model", "value", "--n-train", "2", "--out", str(tmp_path)]) == 2
+    assert "no manifest.json" in capsys.readouterr().err
+    assert cli.main(base + ["--n-train", "2", "--model", "policy"]) == 2
+    assert cli.main(["evaluate", "--model", str(tmp_path), "--data", str(patched)]) == 2
+    assert "no models.eqx" in capsys.readouterr().err
+    broken = tmp_path / "models.eqx"
+    raw = (out / "models.eqx").read_bytes()
+    broken.write_bytes(raw[:-10])
+    assert cli.main(["evaluate", "--model", str(broken), "--data", str(patched)]) == 2
+    assert "corrupted or truncated" in capsys.readouterr().err
+    assert cli.main(["evaluate", "--model", str(out), "--data", str(patched), "--split", "nope"]) == 2
+    assert "no split 'nope'" in capsys.readouterr().err
