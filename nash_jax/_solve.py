@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from jaxtyping import Array, ArrayLike, Float
 
 from ._equilibria import Equilibria
@@ -63,9 +64,55 @@ class SolverOptions(eqx.Module):
         )
 
 
+LANE_AXIS = "lanes"
+"""Name of the mesh axis `solve` shards its lanes over."""
+
+
+def lane_mesh() -> Mesh | None:
+    """The 1-D mesh over `jax.local_devices()` that `solve` shards its lane batches over
+    (axis `LANE_AXIS`), or `None` with a single local device (then nothing is sharded).
+
+    Under `jax.distributed` these are the calling process's own devices: every process
+    solves its own states."""
+    devices = jax.local_devices()
+    if len(devices) == 1:
+        return None
+    return Mesh(np.asarray(devices), (LANE_AXIS,))
+
+
+def _round_up(size: int, mesh: Mesh | None) -> int:
+    """`size` rounded up to a multiple of the mesh's device count."""
+    count = 1 if mesh is None else mesh.size
+    return -(-size // count) * count
+
+
+def _over_lanes(mesh: Mesh | None, lane: Callable, *args):
+    """`jax.vmap(lane)(*args)` over the leading (lane) axis. With a mesh, each device maps
+    its own block of lanes (`jax.shard_map`), so no lane's arithmetic involves another
+    device and a device's Newton loop stops when its own lanes are done.
+
+    `check_vma=False`: every output varies over the lane axis (out_specs says so), and the
+    scans of the RK4 and Newton loops mix per-lane values with closed-over game
+    parameters, which the varying-axes type check would otherwise reject."""
+    if mesh is None:
+        return jax.vmap(lane)(*args)
+    spec = PartitionSpec(LANE_AXIS)
+    mapped = jax.shard_map(
+        jax.vmap(lane), mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False
+    )
+    return mapped(*args)
+
+
+def _place(mesh: Mesh | None, a):
+    """A host array of lanes, on the devices: split over the mesh's lane axis."""
+    if mesh is None:
+        return jnp.asarray(a)
+    return jax.device_put(a, NamedSharding(mesh, PartitionSpec(LANE_AXIS)))
+
+
 @eqx.filter_jit
 @eqx.debug.assert_max_traces(max_traces=None)  # counts traces: see tests
-def _initial_unknowns(game, options: SolverOptions, active, x0, t0, controls):
+def _initial_unknowns(game, options: SolverOptions, active, mesh, x0, t0, controls):
     """Constant-control guesses, restricted to the active components."""
     shooting = options.shooting(game, active)
 
@@ -75,12 +122,12 @@ def _initial_unknowns(game, options: SolverOptions, active, x0, t0, controls):
             y.costates0[shooting._costate_index()], shooting.reduce(y.nodes)
         )
 
-    return jax.vmap(guess)(x0, t0, controls)
+    return _over_lanes(mesh, guess, x0, t0, controls)
 
 
 @eqx.filter_jit
 @eqx.debug.assert_max_traces(max_traces=None)  # counts traces: see tests
-def _newton_round(game, options: SolverOptions, active, x0, t0, y, budget):
+def _newton_round(game, options: SolverOptions, active, mesh, x0, t0, y, budget):
     """Up to `options.round_iterations` Newton iterations on every lane, or the lane's
     remaining `budget` where that is fewer (one compiled program)."""
     shooting = options.shooting(game, active)
@@ -93,7 +140,7 @@ def _newton_round(game, options: SolverOptions, active, x0, t0, y, budget):
         diverged = sol.result == optx.RESULTS.nonlinear_divergence
         return sol.value, done | diverged, sol.stats["num_steps"]
 
-    return jax.vmap(lane)(x0, t0, y, budget)
+    return _over_lanes(mesh, lane, x0, t0, y, budget)
 
 
 def _trajectory(shooting: MultipleShooting, y: ShootingUnknowns, x0, t0, save_steps):
@@ -115,7 +162,7 @@ def _trajectory(shooting: MultipleShooting, y: ShootingUnknowns, x0, t0, save_st
 
 @eqx.filter_jit
 @eqx.debug.assert_max_traces(max_traces=None)  # counts traces: see tests
-def _evaluate(game, options: SolverOptions, active, x0, t0, y):
+def _evaluate(game, options: SolverOptions, active, mesh, x0, t0, y):
     """Values and residuals of every lane's final unknowns."""
     shooting = options.shooting(game, active)
 
@@ -123,12 +170,12 @@ def _evaluate(game, options: SolverOptions, active, x0, t0, y):
         _, values, residual = _trajectory(shooting, y_lane, x, t, save_steps=False)
         return values, residual
 
-    return jax.vmap(lane)(x0, t0, y)
+    return _over_lanes(mesh, lane, x0, t0, y)
 
 
 @eqx.filter_jit
 @eqx.debug.assert_max_traces(max_traces=None)  # counts traces: see tests
-def _dense(game, options: SolverOptions, active, x0, t0, y):
+def _dense(game, options: SolverOptions, active, mesh, x0, t0, y):
     """The full system (all co-state entries) from a solution of the active one, and its
     states, co-states and controls at every RK4 step.
 
@@ -154,17 +201,18 @@ def _dense(game, options: SolverOptions, active, x0, t0, y):
         ts = jnp.linspace(t0b, game.horizon, z.shape[0])
         return ts, x, lam, u, values, res
 
-    return jax.vmap(lane)(x0, t0, y)
+    return _over_lanes(mesh, lane, x0, t0, y)
 
 
-def _map_batches(fn, size, *arrays):
-    """`fn` over leading-axis batches of exactly `size` (the last padded), concatenated."""
+def _map_batches(fn, size, mesh, *arrays):
+    """`fn` over leading-axis batches of exactly `size` (the last padded), placed on the
+    mesh's devices, concatenated."""
     total = jax.tree.leaves(arrays)[0].shape[0]
     outs = []
     for start in range(0, total, size):
         stop = min(start + size, total)
         pad = size - (stop - start)
-        batch = jax.tree.map(lambda a: _pad(a[start:stop], pad), arrays)
+        batch = jax.tree.map(lambda a: _place(mesh, _pad(a[start:stop], pad)), arrays)
         out = fn(*batch)
         outs.append(jax.tree.map(lambda a: np.asarray(a)[: size - pad], out))
     return jax.tree.map(lambda *a: np.concatenate(a), *outs)
@@ -185,7 +233,7 @@ def _put(tree, index, values):
     jax.tree.map(put, tree, values)
 
 
-def _run_newton(game, options, active, x0, t0, y, slots, progress):
+def _run_newton(game, options, active, mesh, x0, t0, y, slots, progress):
     """Continuous batching: `slots` lanes per compiled round; a lane that converges,
     diverges (non-finite residual) or uses up `max_iterations` leaves its slot, and the next
     pending lane takes it. Returns the final unknowns and iteration counts of all lanes."""
@@ -204,9 +252,9 @@ def _run_newton(game, options, active, x0, t0, y, slots, progress):
         # idle slots recompute a live lane; their results are dropped
         lanes = np.where(slot_lane >= 0, slot_lane, slot_lane[live[0]])
         y_new, stopped, steps = _newton_round(
-            game, options, active, jnp.asarray(x0[lanes]), jnp.asarray(t0[lanes]),
-            jax.tree.map(lambda a: jnp.asarray(a[lanes]), y),
-            jnp.asarray(options.max_iterations - iterations[lanes]),
+            game, options, active, mesh, _place(mesh, x0[lanes]), _place(mesh, t0[lanes]),
+            jax.tree.map(lambda a: _place(mesh, a[lanes]), y),
+            _place(mesh, options.max_iterations - iterations[lanes]),
         )
         y_new, stopped, steps = jax.tree.map(np.asarray, (y_new, stopped, steps))
         ids = slot_lane[live]
@@ -294,6 +342,9 @@ def solve(
       lanes at once. Lanes are continuously batched: every `round_iterations` iterations,
       lanes that converged or used up `max_iterations` leave and pending lanes take their
       slots, so a batch costs the sum of its lanes' iterations, not the slowest lane's.
+      With several local devices (`jax.local_devices()`) every batch is split over them
+      along the lane axis (`jax.sharding`, `lane_mesh`), and the lane count of a batch is
+      rounded up to a multiple of the device count; with one device nothing changes.
     - `progress`: optional callback `progress(lanes_done, lanes_total)` after each round.
 
     **Returns:** an `Equilibria` with a leading axis of `N` (also for one state).
@@ -317,6 +368,8 @@ def solve(
     lane_u = np.tile(guesses, (N, 1))
     # slots: enough for the first tier; later (smaller) tiers queue through them
     slots = N * tiers[0].shape[0] if batch_size is None else min(batch_size, N * tiers[0].shape[0])
+    mesh = lane_mesh()
+    slots = _round_up(slots, mesh)  # every device gets as many lanes
     active = active_components(game)
     y = None
     ok = np.zeros((N, G), dtype=bool)
@@ -333,15 +386,16 @@ def solve(
         lanes = (todo[:, None] * G + cols[None, :]).reshape(-1)
         args = (lane_x0[lanes], lane_t0[lanes])
         y_tier = _map_batches(
-            lambda a, b, c: _initial_unknowns(game, options, active, a, b, c),
-            slots, *args, lane_u[lanes],
+            lambda a, b, c: _initial_unknowns(game, options, active, mesh, a, b, c),
+            slots, mesh, *args, lane_u[lanes],
         )  # fmt: skip
         y_tier, its = _run_newton(
-            game, options, active, *args, y_tier, slots, progress
+            game, options, active, mesh, *args, y_tier, slots, progress
         )
         v, r = _map_batches(
-            lambda a, b, c: _evaluate(game, options, active, a, b, c), slots, *args, y_tier
-        )
+            lambda a, b, c: _evaluate(game, options, active, mesh, a, b, c),
+            slots, mesh, *args, y_tier,
+        )  # fmt: skip
         if y is None:
             y = jax.tree.map(lambda a: np.zeros((N * G, *a.shape[1:]), a.dtype), y_tier)
         _put(y, lanes, y_tier)
@@ -357,8 +411,9 @@ def solve(
     best = np.where(converged, np.argmin(total, axis=1), np.argmin(residual, axis=1))
     y_best = _take(y, np.arange(N) * G + best)
     ts, states, costates, controls, dense_values, res = _map_batches(
-        lambda a, b, c: _dense(game, options, active, a, b, c), min(slots, N), x0, t0, y_best
-    )
+        lambda a, b, c: _dense(game, options, active, mesh, a, b, c),
+        _round_up(min(slots, N), mesh), mesh, x0, t0, y_best,
+    )  # fmt: skip
     # the full system must hold too (this also guards the active-component detection)
     converged = converged & (res < options.tol)
     # values of the returned (full-system) solution

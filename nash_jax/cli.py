@@ -2,6 +2,8 @@
 
     nash-jax solve --n 100 --seed 0 --out eq.npz [--t0 0.0] [--batch-size 512]
     nash-jax plot eq.npz [--out fig.png] [--color-by first|guess]
+    nash-jax plot --dataset DIR --out OUT_DIR_OR_PNG [--grid 15] [--split train]
+    nash-jax data --out DIR [...];  nash-jax data inspect DIR
 
 `main(argv)` returns the exit code: 0 on success, 2 for bad input (a clear message on
 stderr). Failed (unconverged) states are data, not errors: `solve` lists every one of them
@@ -38,6 +40,13 @@ def _positive_int(text: str) -> int:
         raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
     if value < 1:
         raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def _grid_points(text: str) -> int:
+    value = _positive_int(text)
+    if value < 2:
+        raise argparse.ArgumentTypeError(f"must be >= 2, got {value}")
     return value
 
 
@@ -81,17 +90,33 @@ def _parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser(
         "plot",
-        help="draw saved trajectories in the (d1, d2) plane with the collision zone",
-        description="Draw the converged trajectories of an .npz written by `nash-jax "
-        "solve` in the (d1, d2) plane, with the collision zone as a grey square "
-        "(the paper's Fig. 2a).",
+        help="draw saved trajectories in the (d1, d2) plane, or the paper's Fig. 2 from a dataset",
+        description="`nash-jax plot FILE.npz`: draw the converged trajectories of an .npz "
+        "written by `nash-jax solve` in the (d1, d2) plane, with the collision zone as a "
+        "grey square (the paper's Fig. 2a). `nash-jax plot --dataset DIR --out OUT`: the "
+        "paper's Fig. 2 panels (a)-(f) from a dataset: trajectories and co-states of a "
+        "split, and player 1's value and q_1 on two slices, solved on a grid once and "
+        "cached in OUT.",
     )
-    p.add_argument("path", type=Path, help=".npz file written by `nash-jax solve`")
+    p.add_argument("path", type=Path, nargs="?", default=None,
+                   help=".npz file written by `nash-jax solve`")  # fmt: skip
     p.add_argument("--out", type=Path, default=None,
-                   help="output PNG (default: the .npz path with .png)")  # fmt: skip
+                   help="output PNG (default: the .npz path with .png); with --dataset a "
+                   "directory (fig2.png, fig2a-f.png, the slice cache) or a .png")  # fmt: skip
     p.add_argument("--color-by", choices=("first", "guess"), default="first",
                    help="colour by which player clears the zone first (default) or by "
                    "the winning initial guess")  # fmt: skip
+    p.add_argument("--dataset", type=Path, default=None,
+                   help="dataset directory (nash-jax data): draw the paper's Fig. 2")  # fmt: skip
+    p.add_argument("--grid", type=_grid_points, default=None,
+                   help="with --dataset: points per slice axis, 2 * grid^2 solves "
+                   "(default 15: 450 states)")  # fmt: skip
+    p.add_argument("--split", default="train",
+                   help="with --dataset: the split drawn in panels (a), (b) (default train)")  # fmt: skip
+    p.add_argument("--trajectories", type=_positive_int, default=40,
+                   help="with --dataset: trajectories drawn in (a), (b) (default 40)")  # fmt: skip
+    p.add_argument("--no-progress", action="store_true",
+                   help="with --dataset: no progress bar for the slice solves")  # fmt: skip
     d = sub.add_parser(
         "data",
         help="build an equilibrium dataset (the paper's splits), or `data inspect DIR`",
@@ -236,6 +261,12 @@ def _plot(args: argparse.Namespace) -> int:
     from ._io import collision_zone_from_metadata, load_equilibria
     from ._plot import plot_trajectories
 
+    if args.dataset is not None:
+        return _plot_dataset(args)
+    if args.path is None:
+        raise _UsageError("give an .npz file written by `nash-jax solve`, or --dataset DIR")
+    if args.grid is not None:
+        raise _UsageError("--grid needs --dataset DIR")
     try:
         eq, metadata = load_equilibria(args.path)
     except (FileNotFoundError, ValueError, json.JSONDecodeError) as e:
@@ -253,6 +284,55 @@ def _plot(args: argparse.Namespace) -> int:
     print(f"drew {int(converged.sum())} of {converged.size} trajectories "
           f"({int((~converged).sum())} unconverged excluded); collision zone "
           f"[{zone[0]:g}, {zone[1]:g}]^2; wrote {out}")  # fmt: skip
+    return EXIT_OK
+
+
+def _plot_dataset(args: argparse.Namespace) -> int:
+    """`nash-jax plot --dataset DIR --out OUT`: the paper's Fig. 2 (nash_jax._figures)."""
+    import nash_jax
+
+    from . import _figures
+
+    if args.path is not None:
+        raise _UsageError("give either an .npz file or --dataset DIR, not both")
+    if args.out is None:
+        raise _UsageError("--out (a directory or a .png) is required with --dataset")
+    if args.out.suffix and args.out.suffix.lower() != ".png":
+        raise _UsageError(f"--out must be a directory or a .png file, got {str(args.out)!r}")
+    grid = _figures.DEFAULT_GRID if args.grid is None else args.grid
+    try:
+        ds = nash_jax.load_dataset(args.dataset)
+        game = ds.game()
+        if game.n_players != 2:
+            raise ValueError(f"Fig. 2 needs the two-player game, {args.dataset} has {game.n_players} players")
+    except (ValueError, FileNotFoundError) as e:
+        raise _UsageError(str(e)) from None
+    if args.split not in ds.splits:
+        raise _UsageError(f"no split {args.split!r} in {args.dataset} (splits: {', '.join(ds.splits)})")
+    n = 2 * grid * grid
+    print(f"nash-jax plot: Fig. 2 of {args.dataset} (split {args.split}); slices "
+          f"{grid} x {grid} x 2 = {n} states", file=sys.stderr)  # fmt: skip
+    progress = _Progress(n, enabled=not args.no_progress)
+    start = time.perf_counter()
+    try:
+        summary = _figures.plot_figure2(ds, args.out, grid=grid, split=args.split,
+                                        trajectories=args.trajectories, progress=progress)  # fmt: skip
+        progress.finish()
+    except ValueError as e:
+        raise _UsageError(str(e)) from None
+    finally:
+        progress.close()
+    wall = time.perf_counter() - start
+    how = "read from the cache" if summary["from_cache"] else "solved"
+    print(f"slices: {summary['converged']} of {summary['solved']} states converged ({how}, "
+          f"{summary['cache']})")  # fmt: skip
+    for name, label in (("dd", "(d1, d2) at t0 = 0"), ("dt", "(d1, t) at d2 = 17.5")):
+        r = summary[name]
+        print(f"  {label}: V1 in [{r['V1_min']:.4g}, {r['V1_max']:.4g}]; q1 > 0 (player 1 "
+              f"yields) {100 * r['q1>0']:.0f} %, q1 < 0 (pushed forward) {100 * r['q1<0']:.0f} %, "
+              f"q1 = 0 {100 * r['q1=0']:.0f} %")  # fmt: skip
+    print(f"drew {summary['trajectories']} trajectories of {args.split}; wrote "
+          f"{', '.join(summary['files'])} in {wall:.1f} s")  # fmt: skip
     return EXIT_OK
 
 
@@ -327,13 +407,73 @@ def _data_inspect(path: Path) -> int:
     from nash_jax.data import _dataset
 
     try:
-        nash_jax.load_dataset(path)  # verifies every shard's hash and the counts
+        ds = nash_jax.load_dataset(path)  # verifies every shard's hash and the counts
         manifest = _dataset._read_manifest(path)
     except (ValueError, FileNotFoundError) as e:
         raise _UsageError(str(e)) from None
     print(f"{path}: dataset {manifest['format']}, every shard's SHA-256 verified")
     _print_manifest_summary(manifest)
+    _print_structure_summary(ds)
     return EXIT_OK
+
+
+def _print_structure_summary(ds) -> None:
+    """Per split and over all kept states: how well the structure `y` reconstructs the
+    co-states and controls, and the interaction types; from the stored structure arrays,
+    or fitted now where the shards have none (format 1)."""
+    from nash_jax.data import _structure
+
+    try:
+        game = ds.game()
+    except ValueError as e:
+        print(f"co-state structure: not available ({e})")
+        return
+    stored = ds.has_structure
+    where = "stored in the shards" if stored else "fitted now: the shards do not store it"
+    print(f"co-state structure y_i = (lambda_i[v_i](T), t_in_i, t_out_i, q_i) ({where}):")
+    print(f"{'split':<12}{'states':>7}{'rel. err lambda_v':>19}{'u within 0.2 (T0)':>19}"
+          f"{'(all grid)':>12}")  # fmt: skip
+    rows = {}
+    for name, split in ds.splits.items():
+        if not split or len(split["x0"]) == 0:
+            continue
+        start = time.perf_counter()
+        fit = _structure.split_structure(split, game)
+        index = np.asarray(split["grid_index"])
+        ok = fit.control_error <= 0.2  # (N, K, P)
+        rows[name] = {
+            "relative": fit.relative_error.ravel(),
+            "t0": np.all(np.take_along_axis(ok, index[:, :, None], axis=1), axis=-1).ravel(),
+            "grid": np.all(ok, axis=-1).ravel(),
+            "types": (split["interaction_type"] if stored else fit.interaction_types())
+            if game.n_players == 2 else None,
+            "seconds": time.perf_counter() - start,
+            "n": len(split["x0"]),
+        }
+    if len(rows) > 1:
+        rows["all"] = {
+            key: np.concatenate([r[key] for r in rows.values()])
+            for key in ("relative", "t0", "grid")
+        }
+        rows["all"]["types"] = None if game.n_players != 2 else np.concatenate(
+            [r["types"] for k, r in rows.items() if k != "all"]
+        )
+        rows["all"]["n"] = sum(r["n"] for k, r in rows.items() if k != "all")
+    for name, r in rows.items():
+        took = f"   (fitted in {r['seconds']:.1f} s)" if not stored and "seconds" in r else ""
+        print(f"{name:<12}{r['n']:>7}{100 * np.median(r['relative']):>18.2f}%"
+              f"{100 * np.mean(r['t0']):>18.2f}%{100 * np.mean(r['grid']):>11.2f}%{took}")  # fmt: skip
+    print("  rel. err: median over (trajectory, player) of ||lambda_v(y) - lambda_v||_2 / "
+          "||lambda_v||_2 over the trajectory's grid; u within 0.2: fraction of the T0 "
+          "samples (and of all grid points) where every player's control from y is within "
+          "0.2 m/s^2 of the BVP control")
+    if game.n_players != 2:
+        return
+    names = _structure.INTERACTION_NAMES
+    print("interaction types: " + "; ".join(f"{k}: {v}" for k, v in names.items()))
+    print(f"{'split':<12}" + "".join(f"{k:>7}" for k in names))
+    for name, r in rows.items():
+        print(f"{name:<12}" + "".join(f"{int(np.sum(r['types'] == k)):>7}" for k in names))
 
 
 def main(argv: Sequence[str] | None = None) -> int:

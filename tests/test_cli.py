@@ -138,23 +138,124 @@ def test_progress_maps_any_unit_to_states():
     bar.close()
 
 
-def test_data_builds_resumes_and_inspects(tmp_path, capsys):
-    """`nash-jax data` builds the four named splits (tiny sizes), a rerun of the same
-    command skips every shard and leaves the files byte-identical, and `data inspect`
-    verifies the hashes and prints each split's counts; a bad word exits 2."""
-    out = tmp_path / "ds"
-    argv = ["data", "--out", str(out), "--n", "3", "--shard-size", "2", "--batch-size", "14",
-            "--no-progress"]  # fmt: skip
-    assert main(argv) == 0
+DATA_ARGV = ["--n", "3", "--shard-size", "2", "--batch-size", "14", "--no-progress"]
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    """`nash-jax data` on the four named splits, 3 states each (tiny sizes)."""
+    out = tmp_path_factory.mktemp("data") / "ds"
+    assert main(["data", "--out", str(out), *DATA_ARGV]) == 0
+    return out
+
+
+def test_data_builds_resumes_and_inspects(dataset, capsys):
+    """`nash-jax data` builds the four named splits, a rerun of the same command skips
+    every shard and leaves the files byte-identical, and `data inspect` verifies the
+    hashes and prints each split's counts, the co-state structure's reconstruction error
+    and interaction types; a bad word exits 2."""
+    out = dataset
     first = {p.name: p.read_bytes() for p in out.iterdir()}
     assert {"manifest.json", "train-00000.npz", "test-00000.npz"} <= set(first)
-    assert main(argv) == 0
+    assert main(["data", "--out", str(out), *DATA_ARGV]) == 0
     assert {p.name: p.read_bytes() for p in out.iterdir()} == first
     capsys.readouterr()
     assert main(["data", "inspect", str(out)]) == 0
     printed = capsys.readouterr().out
-    assert "SHA-256 verified" in printed
+    lines = printed.splitlines()
+    assert "SHA-256 verified" in printed and "nash_jax.dataset/2" in printed
     for split in ("train", "acquisition", "test", "validation"):
-        assert any(line.split()[:3] == [split, "3", "3"] for line in printed.splitlines())
+        assert any(line.split()[:3] == [split, "3", "3"] for line in lines)
+    # the structure table: stored arrays, a row per split and one for all 12 states
+    assert "stored in the shards" in printed
+    table = lines.index(next(line for line in lines if line.startswith("split ") and "rel. err" in line))
+    rows = {line.split()[0]: line.split() for line in lines[table + 1 : table + 6]}
+    assert set(rows) == {"train", "acquisition", "test", "validation", "all"}
+    assert rows["all"][1] == "12"
+    ds = nash_jax.load_dataset(out)
+    game = ds.game()
+    for name, split in ds.splits.items():  # the numbers of structure_report
+        fit = nash_jax.data.split_structure(split, game)
+        at_t0 = nash_jax.data.structure_report(fit, sample_index=split["grid_index"])
+        want = [100 * at_t0["median_relative_error"], 100 * at_t0["control_match"],
+                100 * nash_jax.data.structure_report(fit)["control_match"]]  # fmt: skip
+        got = [float(v.rstrip("%")) for v in rows[name][2:5]]
+        np.testing.assert_allclose(got, want, rtol=0, atol=0.005, err_msg=name)
+    types = lines.index(next(line for line in lines if line.startswith("split ") and " 0 " in line + " "))
+    counts = {line.split()[0]: [int(v) for v in line.split()[1:]] for line in lines[types + 1 : types + 6]}
+    assert all(sum(c) == 3 for k, c in counts.items() if k != "all") and sum(counts["all"]) == 12
     assert main(["data", "frobnicate", str(out)]) == 2
     assert main(["data"]) == 2
+
+
+def _fake_figure_solve(game, x0, t0=0.0, **kwargs):
+    """Straight trajectories whose co-states have the paper's structure: player 1 yields
+    (`q_1 = 100`) when behind, is pushed forward (`q_1 = -10`) when ahead."""
+    from nash_jax.data import reconstruct_costate
+
+    x0 = np.atleast_2d(np.asarray(x0, dtype=float))
+    N, K = len(x0), 31
+    t0 = np.broadcast_to(np.asarray(t0, dtype=float), (N,)).copy()
+    T = float(game.horizon)
+    ts = np.linspace(t0, T, K, axis=1)
+    states = x0[:, None, :] + np.stack([x0[:, 1], 0 * x0[:, 1], x0[:, 3], 0 * x0[:, 3]], -1)[:, None] * (ts - t0[:, None])[..., None]
+    y = np.zeros((N, 2, 4))
+    y[..., 1], y[..., 2] = t0[:, None], (t0 + 0.5 * (T - t0))[:, None]
+    y[:, 0, 3] = np.where(x0[:, 0] < x0[:, 2], 100.0, -10.0)
+    y[:, 1, 3] = -y[:, 0, 3] / 10
+    lam_d, lam_v = reconstruct_costate(y, ts, game)
+    costates = np.zeros((N, K, 2, 4))
+    costates[:, :, 0, 0], costates[:, :, 0, 1] = lam_d[..., 0], lam_v[..., 0]
+    costates[:, :, 1, 2], costates[:, :, 1, 3] = lam_d[..., 1], lam_v[..., 1]
+    v1 = np.where(x0[:, 0] < x0[:, 2], 1000.0, 1.0)
+    return nash_jax.Equilibria(
+        x0=x0, t0=t0, values=np.stack([v1, v1], 1), converged=np.ones(N, bool),
+        residual=np.zeros(N), guess=np.zeros(N, int), ts=ts, states=states,
+        costates=costates, controls=np.clip(lam_v / 2, -5, 10),
+        guess_values=np.zeros((N, 1, 2)), guess_converged=np.ones((N, 1), bool),
+        guess_residual=np.zeros((N, 1)), guess_iterations=np.ones((N, 1), int),
+    )  # fmt: skip
+
+
+def test_plot_dataset_draws_figure_2_and_caches_the_slices(dataset, tmp_path, monkeypatch, capsys):
+    """`nash-jax plot --dataset DIR --out OUT`: the six panels and the combined figure
+    from the dataset (slices solved by a stand-in for `nash_jax.solve`), and the second
+    run reads the slices from the cache."""
+    from nash_jax import _figures
+
+    solved = []
+    monkeypatch.setattr(_figures, "solve", lambda game, x0, t0, **kw: solved.append(len(x0)) or _fake_figure_solve(game, x0, t0))
+    out = tmp_path / "fig2"
+    argv = ["plot", "--dataset", str(dataset), "--out", str(out), "--grid", "3", "--no-progress"]
+    assert main(argv) == 0
+    assert solved == [18]
+    assert sorted(p.name for p in out.iterdir()) == sorted(
+        ["fig2.png", "fig2_slices.npz"] + [f"fig2{p}.png" for p in "abcdef"]
+    )
+    printed = capsys.readouterr().out
+    assert "18 of 18 states converged (solved" in printed and "drew 3 trajectories of train" in printed
+    assert "q1 > 0 (player 1 yields) 33 %" in printed  # d1 < d2 on 3 of the 9 grid points
+    assert main(argv) == 0 and solved == [18]
+    assert "read from the cache" in capsys.readouterr().out
+    assert main(["plot", "--dataset", str(dataset), "--out", str(tmp_path / "f.png"), "--grid", "3",
+                 "--split", "test", "--no-progress"]) == 0  # fmt: skip
+    assert (tmp_path / "f.png").is_file() and (tmp_path / "f_slices.npz").is_file()
+
+
+@pytest.mark.parametrize(
+    "extra",
+    [
+        [],  # no --out
+        ["--out", "x.txt"],
+        ["--out", "o", "--split", "nope"],
+        ["--out", "o", "--grid", "1"],
+        ["--out", "o", "eq.npz"],  # both a file and a dataset
+    ],
+)
+def test_plot_dataset_bad_arguments_exit_2(dataset, extra, tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    assert main(["plot", "--dataset", str(dataset), *extra]) == 2
+    assert capsys.readouterr().err.strip()
+    assert not list(tmp_path.iterdir())
+    assert main(["plot", "--dataset", str(tmp_path / "missing"), "--out", "o"]) == 2
+    assert main(["plot", "eq.npz", "--grid", "3"]) == 2

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import shutil
+import threading
 
 import jax
 import numpy as np
@@ -303,6 +304,12 @@ def test_not_converged_states_are_recorded_and_excluded(free, tmp_path, monkeypa
     failed = everything["status"] == data.NOT_CONVERGED
     assert np.isnan(everything["values"][failed]).all()
     assert np.isnan(everything["grid_values"][failed]).all()
+    # no structure for a state that did not converge; the others have theirs
+    assert np.isnan(everything["structure_y"][failed]).all()
+    assert np.isnan(everything["structure_relative_error"][failed]).all()
+    assert (everything["interaction_type"][failed] == data.NO_TYPE).all()
+    assert np.isfinite(everything["structure_y"][~failed]).all()
+    assert (everything["interaction_type"][~failed] >= 0).all()
 
 
 def test_invalid_arguments_raise(free, tmp_path) -> None:
@@ -318,6 +325,12 @@ def test_invalid_arguments_raise(free, tmp_path) -> None:
         data.generate_dataset(tmp_path, free, SPLITS, times=[0.0, 0.005])
     with pytest.raises(FileNotFoundError):
         data.load_dataset(tmp_path / "nothing")
+    for process in ((2, 2), (0, 0), (-1, 2), (0.0, 1), 3):
+        with pytest.raises(ValueError, match="process"):
+            data.generate_dataset(tmp_path, free, SPLITS, process=process)
+    with pytest.raises(ValueError, match="wait_timeout"):
+        data.generate_dataset(tmp_path, free, SPLITS, wait_timeout=0)
+    assert not list(tmp_path.iterdir())  # refused before anything was written
 
 
 def test_paper_splits_sizes_and_seeds() -> None:
@@ -328,3 +341,187 @@ def test_paper_splits_sizes_and_seeds() -> None:
     assert {n: s.seed for n, s in splits.items()} == data.PAPER_SEEDS
     assert splits["test"].reject_collisions and splits["test"].fill
     assert not any(s.fill or s.reject_collisions for n, s in splits.items() if n != "test")
+
+
+# ---------------------------------------------------------------------------------------
+# Co-state structure in the shards; formats; several processes
+# ---------------------------------------------------------------------------------------
+
+
+def test_shards_store_the_fitted_structure(built, free) -> None:
+    """Every shard holds `fit_costate_structure` of its trajectories, and
+    `trajectory_structure` / `split_structure` read it back."""
+    path, manifest, _ = built
+    assert manifest["config"]["structure"]["tol"] == data._structure.AMPLITUDE_TOL
+    ds = data.load_dataset(path, free, include_rejected=True)
+    assert ds.format == data.FORMAT and ds.has_structure
+    for name, split in ds.splits.items():
+        n = len(split["x0"])
+        assert split["structure_y"].shape == (n, 2, 4)
+        assert split["structure_relative_error"].shape == (n, 2)
+        assert split["structure_max_control_error"].shape == (n, 2)
+        assert split["interaction_type"].shape == (n,) and split["interaction_type"].dtype == np.int8
+        assert split["converged"].all()
+        fit = data.fit_costate_structure(split["ts"], split["costates"], split["controls"], free)
+        np.testing.assert_array_equal(split["structure_y"], fit.y, err_msg=name)
+        np.testing.assert_array_equal(split["structure_relative_error"], fit.relative_error)
+        np.testing.assert_array_equal(split["structure_max_control_error"], fit.control_error.max(axis=1))
+        np.testing.assert_array_equal(split["interaction_type"], fit.interaction_types())
+        np.testing.assert_array_equal(data.trajectory_structure(split, free), split["structure_y"])
+        again = data.split_structure(split, free)
+        np.testing.assert_array_equal(again.y, fit.y)
+        np.testing.assert_allclose(again.relative_error, fit.relative_error, rtol=1e-12, atol=0)
+        np.testing.assert_array_equal(again.control_error, fit.control_error)
+    # without the penalty nobody interacts
+    assert (ds["train"]["interaction_type"] == data._structure.NO_CLOSE_CALL).all()
+
+
+def _as_format_1(src, dst):
+    """Copy the dataset `src` as the previous version wrote it (format 1): no structure
+    arrays, no configuration hash, `kept_before` in the meta, surplus in `status`."""
+    dst.mkdir()
+    manifest = json.loads((src / "manifest.json").read_text())
+    manifest["format"] = data.FORMAT_1
+    del manifest["config"]["structure"]
+    for record in manifest["splits"].values():
+        kept_before = 0
+        for entry in record["shards"]:
+            with np.load(src / entry["file"], allow_pickle=False) as f:
+                arrays = {k: f[k] for k in f.files if k not in data.STRUCTURE_FIELDS}
+            meta = json.loads(str(arrays["meta"]))
+            del meta["config_sha256"]
+            meta.update(format=data.FORMAT_1, kept_before=kept_before)
+            arrays["meta"] = np.asarray(json.dumps(meta, sort_keys=True))
+            status = arrays["status"].copy()
+            status[np.flatnonzero(status == data.KEPT)[entry["kept"]:]] = data.SURPLUS
+            arrays["status"] = status
+            entry["sha256"] = _dataset._write_shard(dst / entry["file"], arrays)
+            kept_before += entry["kept"]
+    _dataset._write_manifest(dst, manifest)
+
+
+POOL = (data.SplitSpec("pool", 4, seed=7, fill=True),)
+
+
+def _fail_first_call(real):
+    """`solve` whose first call reports its first state as not converged."""
+    calls = []
+
+    def solve(game, x0, *args, **kwargs):
+        eq = real(game, x0, *args, **kwargs)
+        calls.append(1)
+        if len(calls) > 1:
+            return eq
+        converged = np.asarray(eq.converged).copy()
+        converged[0] = False
+        return eq.__class__(**{**{f: getattr(eq, f) for f in _dataset.EQUILIBRIA_FIELDS},
+                               "converged": converged})  # fmt: skip
+
+    return solve
+
+
+@pytest.fixture(scope="module")
+def with_surplus(tmp_path_factory, free):
+    """A `fill` split of 4 whose first state fails: round 0 keeps 3, round 1 draws a
+    shard of 2 and keeps 1, the other is surplus."""
+    path = tmp_path_factory.mktemp("surplus")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(_dataset, "solve", _fail_first_call(_dataset.solve))
+        manifest = data.generate_dataset(path, free, POOL, options=OPTIONS, shard_size=SHARD)
+    return path, manifest
+
+
+def test_format_1_datasets_still_load_and_are_never_resumed(with_surplus, free, tmp_path) -> None:
+    """A dataset of the previous format (like runs/paper) loads as before, without the
+    structure arrays; generating into it is refused and leaves it untouched."""
+    path_2, manifest = with_surplus
+    pool = manifest["splits"]["pool"]
+    assert (pool["kept"], pool["failed"], pool["surplus"], len(pool["rounds"])) == (4, 1, 1, 2)
+    path_1 = tmp_path / "old"
+    _as_format_1(path_2, path_1)
+    new = data.load_dataset(path_2, free, include_rejected=True)
+    old = data.load_dataset(path_1, free, include_rejected=True)
+    assert new.format == data.FORMAT and new.has_structure
+    assert old.format == data.FORMAT_1 and not old.has_structure
+    # format 2 stores each candidate's own outcome and applies the manifest's surplus
+    with np.load(path_2 / pool["shards"][-1]["file"]) as last:
+        np.testing.assert_array_equal(last["status"], [data.KEPT, data.KEPT])
+    np.testing.assert_array_equal(new["pool"]["status"][-2:], [data.KEPT, data.SURPLUS])
+    assert len(data.load_dataset(path_2, free)["pool"]["x0"]) == 4
+    for name in new.splits:
+        assert set(new[name]) - set(old[name]) == set(data.STRUCTURE_FIELDS)
+        for key in old[name]:
+            np.testing.assert_array_equal(old[name][key], new[name][key], err_msg=f"{name}.{key}")
+        # the structure is fitted where it is not stored: the same numbers
+        converged = new[name]["converged"]
+        np.testing.assert_array_equal(
+            data.trajectory_structure(old[name], free)[converged], new[name]["structure_y"][converged]
+        )
+    before = {p.name: p.read_bytes() for p in path_1.iterdir()}
+    with pytest.raises(ValueError, match=r"format 'nash_jax\.dataset/1'.*new directory"):
+        data.generate_dataset(path_1, free, POOL, options=OPTIONS, shard_size=SHARD)
+    assert {p.name: p.read_bytes() for p in path_1.iterdir()} == before
+
+
+def test_shards_with_and_without_structure_never_mix(built, free, tmp_path, monkeypatch) -> None:
+    """A format-2 shard without the structure arrays is refused by `load_dataset` and
+    solved again by `generate_dataset`; a changed structure fit is another configuration."""
+    path_a, manifest, _ = built
+    path = tmp_path / "copy"
+    shutil.copytree(path_a, path)
+    entry = manifest["splits"]["train"]["shards"][1]
+    with np.load(path / entry["file"], allow_pickle=False) as f:
+        arrays = {k: f[k] for k in f.files if k not in data.STRUCTURE_FIELDS}
+    stored = json.loads((path / "manifest.json").read_text())
+    stored["splits"]["train"]["shards"][1]["sha256"] = _dataset._write_shard(path / entry["file"], arrays)
+    _dataset._write_manifest(path, stored)
+    with pytest.raises(ValueError, match=f"{entry['file']} of split 'train' lacks the co-state structure"):
+        data.load_dataset(path, free)
+    _, lines = _generate(path, free)
+    assert [line.split(":")[0] for line in lines if "re-solved" in line] == [entry["file"]]
+    assert (path / entry["file"]).read_bytes() == (path_a / entry["file"]).read_bytes()
+    data.load_dataset(path, free)
+    real = _dataset._structure_config
+    monkeypatch.setattr(_dataset, "_structure_config", lambda game: {**real(game), "tol": 1e-2})
+    with pytest.raises(ValueError, match=r"another configuration.*structure\.tol"):
+        _generate(path, free)
+
+
+def test_two_processes_build_the_uninterrupted_dataset(built, free, tmp_path) -> None:
+    """Two processes (`process=(k, 2)`, here threads on one shared directory) split the
+    shards round-robin (`shard_owner`), wait for each other's, and end with the same
+    files and manifest as one process."""
+    path_a, manifest_a, _ = built
+    path = tmp_path / "two"
+    results, errors = {}, []
+    seen: dict[int, list] = {0: [], 1: []}
+
+    def run(k):
+        try:
+            results[k] = data.generate_dataset(
+                path, free, SPLITS, options=OPTIONS, shard_size=SHARD, process=(k, 2),
+                wait_timeout=600, progress=seen[k].append,
+            )  # fmt: skip
+        except BaseException as e:  # noqa: BLE001 - reported below
+            errors.append(e)
+
+    threads = [threading.Thread(target=run, args=(k,)) for k in (0, 1)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors, errors
+    assert results[0] == results[1] == manifest_a
+    files = sorted(p.name for p in path_a.iterdir())
+    assert sorted(p.name for p in path.iterdir()) == files
+    for name in files:
+        assert (path_a / name).read_bytes() == (path / name).read_bytes(), name
+    # the plan order: round 0 of train, then of test, then test's further rounds
+    order = [e["file"] for split in ("train", "test") for e in manifest_a["splits"][split]["shards"]
+             if e["round"] == 0]  # fmt: skip
+    order += [e["file"] for e in manifest_a["splits"]["test"]["shards"] if e["round"] > 0]
+    owner = {file: data.shard_owner(j, 2) for j, file in enumerate(order)}
+    assert set(owner.values()) == {0, 1}
+    for k in (0, 1):  # every process reports every shard once, with its owner
+        assert sorted(e["file"] for e in seen[k]) == sorted(order)
+        assert all(e["process"] == owner[e["file"]] and not e["skipped"] for e in seen[k])

@@ -3,16 +3,24 @@
 - `equilibria_on_grid`, `cost_to_go`, `default_times`, `collisions`: samples of solved
   equilibria on the paper's time grid `T0`.
 - `generate_dataset`, `load_dataset`, `SplitSpec`, `paper_splits`: named splits stored
-  as hashed, resumable `.npz` shards plus a JSON manifest.
+  as hashed, resumable `.npz` shards plus a JSON manifest, with the fitted co-state
+  structure of every trajectory; solved over all local devices and, under
+  `jax.distributed`, several processes (`shard_owner`).
+- `fit_costate_structure`, `split_structure`, `interaction_type`, ...: the co-state
+  structure `y_i = (lambda_i[v_i](T), t_in_i, t_out_i, q_i)`.
 """
 
 from ._dataset import (
     COLLISION as COLLISION,
     FORMAT as FORMAT,
+    FORMAT_1 as FORMAT_1,
+    FORMATS as FORMATS,
     KEPT as KEPT,
+    NO_TYPE as NO_TYPE,
     NOT_CONVERGED as NOT_CONVERGED,
     PAPER_SEEDS as PAPER_SEEDS,
     STATUS_NAMES as STATUS_NAMES,
+    STRUCTURE_FIELDS as STRUCTURE_FIELDS,
     SURPLUS as SURPLUS,
     Dataset as Dataset,
     SplitSpec as SplitSpec,
@@ -20,6 +28,7 @@ from ._dataset import (
     load_dataset as load_dataset,
     paper_splits as paper_splits,
     round_seed as round_seed,
+    shard_owner as shard_owner,
 )
 from ._grid import (
     GridSamples as GridSamples,
@@ -35,6 +44,7 @@ from ._structure import (
     reconstruct_controls as reconstruct_controls,
     reconstruct_costate as reconstruct_costate,
     restrict_structure as restrict_structure,
+    split_structure as split_structure,
     structure_report as structure_report,
     trajectory_structure as trajectory_structure,
 )

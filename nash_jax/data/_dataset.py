@@ -5,11 +5,17 @@ Layout of a dataset directory:
 
 - `manifest.json`: format tag, the configuration (package and JAX versions, game class and
   parameters, solver options, batch size, shard size, sample times, split specs with their
-  seeds) and, per split, the rounds drawn, the counts (candidates, kept, failed,
-  collided, surplus), the `x0` of every state that did not converge, and the shard list
-  with each shard's SHA-256.
+  seeds, the co-state structure fit) and, per split, the rounds drawn, the counts
+  (candidates, kept, failed, collided, surplus), the `x0` of every state that did not
+  converge, and the shard list with each shard's SHA-256 and counts.
 - `<split>-<k>.npz`: shard `k` of a split, the states `[start, start + count)` of one
-  round's Latin-hypercube sample, every candidate with a `status` (kept or why not).
+  round's Latin-hypercube sample, every candidate with its `status` (kept or why not) and,
+  in format `nash_jax.dataset/2`, the fitted co-state structure (`structure_y`, ...).
+
+A shard's content is a function of the configuration and its place in the plan only (one
+`nash_jax.solve` call on exactly its states), so shards can be solved in any order and by
+several processes (`jax.distributed`): which kept candidates of a `fill` split are surplus
+depends on the shards before it and is recorded in the manifest, not in the shard.
 
 Every file is written atomically (temporary file in the same directory, then
 `os.replace`), and shards are byte-deterministic (fixed zip timestamps, sorted entries), so
@@ -24,6 +30,7 @@ import math
 import os
 import re
 import tempfile
+import time
 import zipfile
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -38,15 +45,39 @@ from .._io import game_metadata, options_metadata
 from .._sampling import latin_hypercube
 from .._solve import SolverOptions, solve
 from ._grid import _samples, collisions, cost_to_go, default_times
+from ._structure import AMPLITUDE_TOL, TIME_TOL, fit_costate_structure, interaction_type
 
-FORMAT = "nash_jax.dataset/1"
-"""The `format` tag of every manifest and shard `generate_dataset` writes."""
+FORMAT_1 = "nash_jax.dataset/1"
+"""The first format: shards without the co-state structure arrays (still read)."""
+FORMAT = "nash_jax.dataset/2"
+"""The `format` tag of every manifest and shard `generate_dataset` writes: format 1 plus
+the co-state structure arrays in every shard (for games with that structure), the config
+hash in every shard's `meta`, and surplus recorded in the manifest (the shard's `status`
+is the candidate's own outcome)."""
+FORMATS = (FORMAT_1, FORMAT)
+"""The formats `load_dataset` reads."""
 
 MANIFEST = "manifest.json"
 
 KEPT, NOT_CONVERGED, COLLISION, SURPLUS = 0, 1, 2, 3
-"""`status` codes of a candidate state in a shard."""
+"""`status` codes of a candidate state (as `load_dataset` returns them)."""
 STATUS_NAMES = {KEPT: "kept", NOT_CONVERGED: "not_converged", COLLISION: "collision", SURPLUS: "surplus"}
+
+NO_TYPE = -1
+"""`interaction_type` of a candidate that did not converge (its `structure_*` arrays are
+NaN), or of every candidate of a game with other than two players."""
+
+STRUCTURE_FIELDS = (
+    "structure_y",
+    "structure_relative_error",
+    "structure_max_control_error",
+    "interaction_type",
+)
+"""The co-state structure arrays of a format-2 shard (docs/DATASETS.md)."""
+
+POLL_SECONDS = 1.0
+"""How often a process of a multi-process `generate_dataset` looks for the shards of the
+others (and process 0's final manifest)."""
 
 MAX_ROUNDS = 50
 """Rounds of drawing a `fill` split may take before `generate_dataset` gives up."""
@@ -184,10 +215,16 @@ def _read_manifest(root: Path) -> dict:
         manifest = json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise ValueError(f"{path} is not a valid JSON manifest: {e}") from None
-    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
+    if not isinstance(manifest, dict) or manifest.get("format") not in FORMATS:
         got = manifest.get("format") if isinstance(manifest, dict) else None
-        raise ValueError(f"{path}: unknown format {got!r}, expected {FORMAT!r}")
+        raise ValueError(f"{path}: unknown format {got!r}, expected one of {list(FORMATS)}")
     return manifest
+
+
+def _config_sha256(config: dict) -> str:
+    """SHA-256 of the configuration's canonical JSON (sorted keys), stored in every
+    format-2 shard's `meta`."""
+    return hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()
 
 
 def _plain(value: Any) -> Any:
@@ -215,6 +252,24 @@ def _differences(a: Any, b: Any, prefix: str = "") -> list[str]:
 # ----------------------------------------------------------------------------------------
 
 
+def _has_structure(game: AbstractGame) -> bool:
+    """Whether the game's co-states have the paper's structure (the intersection game)."""
+    return hasattr(game, "alpha") and hasattr(game, "player_states")
+
+
+def _structure_config(game: AbstractGame) -> dict | None:
+    """How the shards' co-state structure is fitted (part of the configuration), or `None`
+    for a game without that structure (its shards hold no structure arrays)."""
+    if not _has_structure(game):
+        return None
+    return {
+        "fit": "fit_costate_structure",
+        "terminal": "fit",
+        "tol": AMPLITUDE_TOL,
+        "time_tol": TIME_TOL,
+    }
+
+
 def _config(game, splits, times, options, batch_size, shard_size) -> dict:
     from .. import __version__
 
@@ -229,12 +284,40 @@ def _config(game, splits, times, options, batch_size, shard_size) -> dict:
             "t0": 0.0,
             "times": [float(t) for t in times],
             "splits": [dataclasses.asdict(s) for s in splits],
+            "structure": _structure_config(game),
         }
     )
 
 
-def _solve_shard(game, x0, times, options, batch_size, spec, kept_before, meta) -> dict[str, np.ndarray]:
-    """Solve one shard's states and classify them; the arrays of its file."""
+def _structure_arrays(eq, game, converged, cfg: dict) -> dict[str, np.ndarray]:
+    """The co-state structure arrays of a shard: the fit of every candidate's trajectory,
+    NaN (`interaction_type` `NO_TYPE`) where it did not converge."""
+    fit = fit_costate_structure(
+        eq.ts, eq.costates, eq.controls, game, tol=cfg["tol"], terminal=cfg["terminal"]
+    )
+    y = np.array(fit.y)
+    relative = np.array(fit.relative_error)
+    worst = np.max(fit.control_error, axis=1)  # (S, P)
+    if y.shape[1] == 2:
+        types = interaction_type(fit.y, fit.t0, tol=cfg["tol"], time_tol=cfg["time_tol"])
+    else:
+        types = np.full(len(y), NO_TYPE)
+    y[~converged] = np.nan
+    relative[~converged] = np.nan
+    worst[~converged] = np.nan
+    types = np.where(converged, types, NO_TYPE).astype(np.int8)
+    return {
+        "structure_y": y,
+        "structure_relative_error": relative,
+        "structure_max_control_error": worst,
+        "interaction_type": types,
+    }
+
+
+def _solve_shard(game, x0, times, options, batch_size, spec, meta, structure) -> dict[str, np.ndarray]:
+    """Solve one shard's states, classify them and fit their co-state structure; the
+    arrays of its file. `status` is each candidate's own outcome (`KEPT`, `NOT_CONVERGED`,
+    `COLLISION`): whether a kept one is surplus is decided by the manifest."""
     eq = jax.tree.map(np.asarray, solve(game, x0, 0.0, options=options, batch_size=batch_size))
     V = cost_to_go(eq, game)
     grid = _samples(eq, game, times, V)
@@ -244,12 +327,6 @@ def _solve_shard(game, x0, times, options, batch_size, spec, kept_before, meta) 
     status[~converged] = NOT_CONVERGED
     if spec.reject_collisions:
         status[converged & collided] = COLLISION
-    kept = kept_before
-    for i in np.flatnonzero(status == KEPT):
-        if spec.fill and kept >= spec.size:
-            status[i] = SURPLUS
-        else:
-            kept += 1
     V[~converged] = np.nan
     arrays = {name: np.asarray(getattr(eq, name)) for name in EQUILIBRIA_FIELDS}
     arrays.update(
@@ -265,26 +342,107 @@ def _solve_shard(game, x0, times, options, batch_size, spec, kept_before, meta) 
         draw_index=meta["start"] + np.arange(len(x0), dtype=np.int64),
         meta=np.asarray(json.dumps(meta, sort_keys=True)),
     )
+    if structure is not None:
+        arrays.update(_structure_arrays(eq, game, converged, structure))
     return arrays
 
 
-def _existing_shard(root: Path, entry: dict | None, plan: dict, x0: np.ndarray) -> np.ndarray | None:
-    """The `status` array of a shard already on disk that matches the manifest entry's hash
-    and the planned states, or `None` (then it is recomputed)."""
-    if entry is None:
-        return None
-    path = root / entry["file"]
-    if not path.is_file() or any(entry.get(k) != plan[k] for k in ("round", "round_seed", "start", "count")):
-        return None
-    if _sha256(path) != entry["sha256"]:
+def _shard_meta(plan: dict, config: dict, config_sha: str) -> dict:
+    return {"format": FORMAT, "config_sha256": config_sha, **plan,
+            "times": config["times"], "game": config["game"]}  # fmt: skip
+
+
+def _existing_shard(path: Path, meta: dict, x0: np.ndarray, structure: bool) -> np.ndarray | None:
+    """The `status` of a shard file already on disk that is intact and is the planned
+    shard of this configuration, else `None` (then it is solved again).
+
+    Checked: every zip entry's CRC-32 (`zipfile.testzip`), the stored `meta` equal to the
+    planned one (format, configuration hash, split, shard, round, seed, start, count,
+    times, game), `x0` equal to the planned states, and the structure arrays present
+    where the configuration has them. The manifest's hash is not needed, so a shard
+    written just before a kill, or by another process, is recognised too."""
+    if not path.is_file():
         return None
     try:
+        with zipfile.ZipFile(path) as zf:
+            if zf.testzip() is not None:
+                return None
         with np.load(path, allow_pickle=False) as data:
+            if json.loads(str(data["meta"])) != _plain(meta):
+                return None
             if not np.array_equal(data["x0"], x0):
                 return None
-            return np.asarray(data["status"])
-    except Exception:  # noqa: BLE001 - an unreadable shard is recomputed
+            if structure and not set(STRUCTURE_FIELDS) <= set(data.files):
+                return None
+            status = np.asarray(data["status"])
+    except Exception:  # noqa: BLE001 - an unreadable shard is solved again
         return None
+    if status.shape != (len(x0),) or not np.isin(status, (KEPT, NOT_CONVERGED, COLLISION)).all():
+        return None
+    return status
+
+
+def shard_owner(index: int, process_count: int) -> int:
+    """The process that solves the `index`-th shard of the plan when `process_count`
+    processes generate a dataset together: `index mod process_count`.
+
+    The plan numbers shards in the order they are drawn: first round 0 of every split (in
+    the order of `splits`), then each further round of the `fill` splits. Every process
+    computes the same plan, so they agree without talking to each other.
+
+    **Arguments:**
+    - `index`: the shard's position in the plan, `>= 0`.
+    - `process_count`: the number of processes, `>= 1`.
+
+    **Returns:** the owning process index in `[0, process_count)`.
+    """
+    if process_count < 1 or index < 0:
+        raise ValueError(
+            f"shard_owner: need index >= 0 and process_count >= 1, got {index}, {process_count}"
+        )
+    return index % process_count
+
+
+def _processes(process) -> tuple[int, int]:
+    if process is None:
+        return jax.process_index(), jax.process_count()
+    ok = (
+        isinstance(process, (tuple, list))
+        and len(process) == 2
+        and all(isinstance(v, int) and not isinstance(v, bool) for v in process)
+        and process[1] >= 1
+        and 0 <= process[0] < process[1]
+    )
+    if not ok:
+        raise ValueError(
+            f"generate_dataset: `process` must be (index, count) with 0 <= index < count, "
+            f"got {process!r}"
+        )
+    return int(process[0]), int(process[1])
+
+
+def _wait(what: str, ready: Callable[[], Any], timeout: float | None) -> Any:
+    """Poll `ready()` every `POLL_SECONDS` until it returns something other than `None`."""
+    start = time.monotonic()
+    while True:
+        out = ready()
+        if out is not None:
+            return out
+        if timeout is not None and time.monotonic() - start > timeout:
+            raise TimeoutError(f"generate_dataset: gave up waiting for {what} after {timeout} s")
+        time.sleep(POLL_SECONDS)
+
+
+@dataclasses.dataclass
+class _Shard:
+    """One planned shard: its plan entry, states, owner and (once known) status."""
+
+    plan: dict
+    x0: np.ndarray
+    owner: int
+    status: np.ndarray | None = None
+    sha256: str | None = None
+    skipped: bool = False
 
 
 def generate_dataset(
@@ -298,21 +456,36 @@ def generate_dataset(
     shard_size: int = 256,
     log: Callable[[str], None] | None = None,
     progress: Callable[[dict], None] | None = None,
+    process: tuple[int, int] | None = None,
+    wait_timeout: float | None = None,
 ) -> dict:
     """Solve the equilibria of every split's Latin-hypercube states at `t0 = 0` and store
-    them, with their samples on `times`, as shards plus a manifest in the directory `path`.
+    them, with their samples on `times` and their fitted co-state structure, as shards
+    plus a manifest in the directory `path`.
 
     Per split, round 0 is `latin_hypercube(game, spec.size, spec.seed)`. For a `fill`
     split, round `r >= 1` draws `ceil(deficit / shard_size) * shard_size` more states
     (seed `round_seed(spec.seed, r)`) until `spec.size` are kept; states beyond that count
     are solved but marked `surplus`. Each round is cut into shards of `shard_size`
-    consecutive states; each shard is one `nash_jax.solve` call on exactly its states, so
-    its content depends on nothing that ran before it.
+    consecutive states; each shard is one `nash_jax.solve` call on exactly its states (its
+    batches split over all local devices, see `solve`), so its content depends on nothing
+    that ran before it. Round 0 of every split is solved first, then the further rounds.
+    For a game with the paper's co-state structure (`nash_jax.intersection()`), every
+    shard also holds `fit_costate_structure` of its trajectories (`structure_y`,
+    `structure_relative_error`, `structure_max_control_error`, `interaction_type`).
 
-    Resume: rerunning with the same arguments on the same directory skips every shard the
-    manifest lists whose file exists with the listed SHA-256 (and the planned `x0`), and
-    computes the rest; the result equals an uninterrupted run's. A different
-    configuration on an existing dataset directory is refused.
+    Several processes: under `jax.distributed` (`jax.process_count() > 1`), or with
+    `process=(k, n)`, every process runs this function with the same arguments on the same
+    (shared) directory; shard `j` of the plan is solved by process `shard_owner(j, n)`,
+    the others wait for its file. Process 0 writes the manifest (after each shard it has
+    seen, and once every shard exists); the others return once that final manifest is on
+    disk.
+
+    Resume: rerunning with the same arguments on the same directory skips every planned
+    shard whose file is intact and holds the planned states of this configuration
+    (`meta`, `x0`, zip CRCs), and solves the rest; the result equals an uninterrupted
+    run's. A different configuration, or a dataset of the older format
+    `nash_jax.dataset/1` (no structure arrays), on an existing directory is refused.
 
     **Arguments:**
     - `path`: dataset directory (created).
@@ -323,15 +496,20 @@ def generate_dataset(
     - `options`, `batch_size`: passed to `nash_jax.solve`.
     - `shard_size`: states per shard, `>= 1`.
     - `log`: optional callback for one line of progress per shard.
-    - `progress`: optional callback, after each shard, with that shard's manifest entry
-      (`split`, `count`, `kept`, `failed`, `collided`, `surplus`, ...) and `skipped`
-      (whether it was already present).
+    - `progress`: optional callback, for each shard once its counts are final, with its
+      manifest entry (`split`, `count`, `kept`, `failed`, `collided`, `surplus`, ...),
+      `skipped` (already present) and `process` (the process that solved it).
+    - `process`: `(index, count)` of this process among those generating the dataset
+      together; default `(jax.process_index(), jax.process_count())`.
+    - `wait_timeout`: seconds a process waits for another's shard (or the final manifest)
+      before `TimeoutError`; default `None`, no limit.
 
     **Returns:** the manifest (as written to `manifest.json`).
 
     **Raises:** `ValueError` for invalid arguments or a directory holding a dataset of
-    another configuration; `RuntimeError` if a `fill` split is not filled in `MAX_ROUNDS`
-    rounds (the manifest then records what was done).
+    another configuration or format; `RuntimeError` if a `fill` split is not filled in
+    `MAX_ROUNDS` rounds (the manifest then records what was done); `TimeoutError` (several
+    processes, with `wait_timeout`).
     """
     root = Path(path)
     splits = paper_splits() if splits is None else tuple(splits)
@@ -347,6 +525,8 @@ def generate_dataset(
             f"generate_dataset: {type(game).__name__} has no `collision_zone()`, needed by "
             "a split with `reject_collisions`"
         )
+    if wait_timeout is not None and not wait_timeout > 0:
+        raise ValueError(f"generate_dataset: `wait_timeout` must be None or > 0, got {wait_timeout!r}")
     times = default_times(game) if times is None else np.atleast_1d(np.asarray(times, dtype=float))
     T = float(game.horizon)
     steps = options.num_segments * options.steps_per_segment
@@ -356,25 +536,34 @@ def generate_dataset(
             f"generate_dataset: `times` must be a non-empty vector of points of the solver's "
             f"grid on [0, {T}] (spacing T / {steps}), got {times}"
         )
+    me, count = _processes(process)
+    writer = me == 0
     say = log or (lambda _msg: None)
     config = _config(game, splits, times, options, batch_size, shard_size)
+    config_sha = _config_sha256(config)
+    structure = config["structure"]
 
     root.mkdir(parents=True, exist_ok=True)
-    old_splits: dict = {}
     if (root / MANIFEST).exists():
         old = _read_manifest(root)
+        if old["format"] != FORMAT:
+            raise ValueError(
+                f"generate_dataset: {root} holds a dataset of format {old['format']!r} "
+                f"(shards without the co-state structure arrays); this version writes "
+                f"{FORMAT!r} and never mixes the two in one dataset. The old dataset stays "
+                "readable with load_dataset; generate into a new directory"
+            )
         diff = _differences(old.get("config"), config)
         if diff:
             raise ValueError(
                 f"generate_dataset: {root} holds a dataset of another configuration "
                 f"({'; '.join(diff)}); use a new directory"
             )
-        old_splits = old.get("splits", {})
     manifest = {"format": FORMAT, "config": config, "splits": {}}
-
+    records: dict[str, dict] = {}
+    planned: dict[str, list[_Shard]] = {}
     for spec in splits:
-        old_entries = {e["file"]: e for e in old_splits.get(spec.name, {}).get("shards", [])}
-        record = {
+        records[spec.name] = {
             "requested": spec.size,
             "seed": spec.seed,
             "reject_collisions": spec.reject_collisions,
@@ -389,73 +578,147 @@ def generate_dataset(
             "rounds": [],
             "shards": [],
         }
-        manifest["splits"][spec.name] = record
-        r = 0
-        while True:
-            if r == 0:
-                n_draw = spec.size
-            elif spec.fill and record["kept"] < spec.size:
+        manifest["splits"][spec.name] = records[spec.name]
+        planned[spec.name] = []
+    specs = {spec.name: spec for spec in splits}
+    next_index = 0  # position in the plan, for `shard_owner`
+
+    def draw(spec: SplitSpec, r: int) -> list[_Shard]:
+        nonlocal next_index
+        record = records[spec.name]
+        n_draw = spec.size if r == 0 else math.ceil((spec.size - record["kept"]) / shard_size) * shard_size
+        seed_r = round_seed(spec.seed, r)
+        x_round = latin_hypercube(game, n_draw, seed_r)
+        record["rounds"].append({"round": r, "seed": seed_r, "drawn": n_draw})
+        out = []
+        for start in range(0, n_draw, shard_size):
+            x0 = x_round[start : start + shard_size]
+            k = len(planned[spec.name])
+            plan = {
+                "file": f"{spec.name}-{k:05d}.npz",
+                "split": spec.name,
+                "shard": k,
+                "round": r,
+                "round_seed": seed_r,
+                "start": start,
+                "count": len(x0),
+            }
+            shard = _Shard(plan, x0, shard_owner(next_index, count))
+            next_index += 1
+            planned[spec.name].append(shard)
+            out.append(shard)
+        return out
+
+    def finalize() -> None:
+        """Count every shard whose status is known and whose predecessors are counted
+        (surplus depends on the kept count before the shard)."""
+        changed = False
+        for name, shards in planned.items():
+            spec, record = specs[name], records[name]
+            while len(record["shards"]) < len(shards) and shards[len(record["shards"])].status is not None:
+                sh = shards[len(record["shards"])]
+                status = sh.status
+                n_kept = int(np.sum(status == KEPT))
+                kept = min(n_kept, max(0, spec.size - record["kept"])) if spec.fill else n_kept
+                counts = {
+                    "kept": kept,
+                    "failed": int(np.sum(status == NOT_CONVERGED)),
+                    "collided": int(np.sum(status == COLLISION)),
+                    "surplus": n_kept - kept,
+                }
+                record["shards"].append({**sh.plan, "sha256": sh.sha256, **counts})
+                record["candidates"] += len(sh.x0)
+                for key, v in counts.items():
+                    record[key] += v
+                record["failed_x0"] += sh.x0[status == NOT_CONVERGED].tolist()
+                changed = True
+                if progress is not None:
+                    progress({**record["shards"][-1], "skipped": sh.skipped, "process": sh.owner})
+        if changed and writer:
+            _write_manifest(root, manifest)
+
+    def run_own(sh: _Shard) -> None:
+        meta = _shard_meta(sh.plan, config, config_sha)
+        file = root / sh.plan["file"]
+        status = _existing_shard(file, meta, sh.x0, structure is not None)
+        if status is not None:
+            sh.status, sh.sha256, sh.skipped = status, _sha256(file), True
+            action = "present, intact: skipped"
+        else:
+            existed = file.exists()
+            spec = specs[sh.plan["split"]]
+            arrays = _solve_shard(game, sh.x0, times, options, batch_size, spec, meta, structure)
+            sh.sha256 = _write_shard(file, arrays)
+            sh.status = arrays["status"]
+            action = "re-solved (present, but damaged or not the planned shard)" if existed else "solved"
+        finalize()
+        if count == 1:
+            record = records[sh.plan["split"]]
+            say(
+                f"{sh.plan['file']}: {action}; {sh.plan['split']} kept {record['kept']}/"
+                f"{specs[sh.plan['split']].size} (failed {record['failed']}, collided {record['collided']})"
+            )
+        else:  # the split's counts wait for the other processes' shards
+            status = sh.status
+            say(
+                f"{sh.plan['file']}: {action} (process {me} of {count}); its "
+                f"{len(status)} states: {int(np.sum(status == KEPT))} kept or surplus, "
+                f"{int(np.sum(status == NOT_CONVERGED))} failed, "
+                f"{int(np.sum(status == COLLISION))} collided"
+            )
+
+    def wait_other(sh: _Shard) -> None:
+        meta = _shard_meta(sh.plan, config, config_sha)
+        file = root / sh.plan["file"]
+        status = _existing_shard(file, meta, sh.x0, structure is not None)
+        if status is None:
+            say(f"{sh.plan['file']}: waiting for process {sh.owner}")
+            status = _wait(
+                f"{file} (process {sh.owner})",
+                lambda: _existing_shard(file, meta, sh.x0, structure is not None),
+                wait_timeout,
+            )
+        sh.status, sh.sha256 = status, _sha256(file)
+        finalize()
+
+    todo = [(spec, 0) for spec in splits]
+    while todo:
+        shards = [sh for spec, r in todo for sh in draw(spec, r)]
+        for sh in shards:
+            if sh.owner == me:
+                run_own(sh)
+        for sh in shards:
+            if sh.owner != me:
+                wait_other(sh)
+        todo = []
+        for spec in splits:
+            record = records[spec.name]
+            if record["complete"]:
+                continue
+            if spec.fill and record["kept"] < spec.size:
+                r = len(record["rounds"])
                 if r >= MAX_ROUNDS:
-                    _write_manifest(root, manifest)
+                    if writer:
+                        _write_manifest(root, manifest)
                     raise RuntimeError(
                         f"generate_dataset: split {spec.name!r} kept {record['kept']} of "
                         f"{spec.size} states after {MAX_ROUNDS} rounds"
                     )
-                n_draw = math.ceil((spec.size - record["kept"]) / shard_size) * shard_size
+                todo.append((spec, r))
             else:
-                break
-            seed_r = round_seed(spec.seed, r)
-            x_round = latin_hypercube(game, n_draw, seed_r)
-            record["rounds"].append({"round": r, "seed": seed_r, "drawn": n_draw})
-            for start in range(0, n_draw, shard_size):
-                x0 = x_round[start : start + shard_size]
-                k = len(record["shards"])
-                plan = {
-                    "file": f"{spec.name}-{k:05d}.npz",
-                    "split": spec.name,
-                    "shard": k,
-                    "round": r,
-                    "round_seed": seed_r,
-                    "start": start,
-                    "count": len(x0),
-                }
-                status = _existing_shard(root, old_entries.get(plan["file"]), plan, x0)
-                if status is not None:
-                    sha = old_entries[plan["file"]]["sha256"]
-                    action = "present, hash ok: skipped"
-                else:
-                    meta = {"format": FORMAT, **plan, "kept_before": record["kept"],
-                            "times": config["times"], "game": config["game"]}  # fmt: skip
-                    arrays = _solve_shard(
-                        game, x0, times, options, batch_size, spec, record["kept"], meta
-                    )
-                    status = arrays["status"]
-                    sha = _write_shard(root / plan["file"], arrays)
-                    action = "solved" if plan["file"] not in old_entries else (
-                        "re-solved (listed in the manifest, but missing, changed or not the planned states)"
-                    )
-                counts = {
-                    "kept": int(np.sum(status == KEPT)),
-                    "failed": int(np.sum(status == NOT_CONVERGED)),
-                    "collided": int(np.sum(status == COLLISION)),
-                    "surplus": int(np.sum(status == SURPLUS)),
-                }
-                record["shards"].append({**plan, "sha256": sha, **counts})
-                record["candidates"] += len(x0)
-                for key, v in counts.items():
-                    record[key] += v
-                record["failed_x0"] += x0[status == NOT_CONVERGED].tolist()
-                _write_manifest(root, manifest)
-                if progress is not None:
-                    progress({**record["shards"][-1], "skipped": action.startswith("present")})
-                say(
-                    f"{plan['file']}: {action}; {spec.name} kept {record['kept']}/{spec.size} "
-                    f"(failed {record['failed']}, collided {record['collided']})"
-                )
-            r += 1
-        record["complete"] = True
+                record["complete"] = True
+    if writer:
         _write_manifest(root, manifest)
-    return manifest
+        return manifest
+
+    def final_manifest():
+        try:
+            on_disk = _read_manifest(root)
+        except (FileNotFoundError, ValueError):
+            return None
+        return on_disk if on_disk == _plain(manifest) else None
+
+    return _wait(f"process 0's final manifest in {root}", final_manifest, wait_timeout)
 
 
 # ----------------------------------------------------------------------------------------
@@ -474,8 +737,10 @@ class Dataset:
       (`x0`, `t0`, `values`, `converged`, ..., `ts`, `states`, `costates`, `controls`,
       `guess_*`), `cost_to_go (N, K, P)`, the samples on `times` (`grid_index`,
       `grid_states`, `grid_values`, `grid_costates`, `grid_controls`), `status`,
-      `collision`, `draw_round`, `draw_index`, and any further per-state array a shard
-      holds (e.g. fitted co-state parameters added later).
+      `collision`, `draw_round`, `draw_index`, in format `nash_jax.dataset/2` the
+      co-state structure (`structure_y (N, P, 4)`, `structure_relative_error (N, P)`,
+      `structure_max_control_error (N, P)`, `interaction_type (N,)`; see
+      `STRUCTURE_FIELDS`), and any further per-state array a shard holds.
     """
 
     path: Path
@@ -486,6 +751,34 @@ class Dataset:
     def __getitem__(self, name: str) -> dict[str, np.ndarray]:
         return self.splits[name]
 
+    @property
+    def format(self) -> str:
+        """The manifest's format tag (`FORMAT_1` or `FORMAT`)."""
+        return self.manifest["format"]
+
+    @property
+    def has_structure(self) -> bool:
+        """Whether the shards hold the co-state structure arrays."""
+        return all(f in split for split in self.splits.values() for f in STRUCTURE_FIELDS)
+
+    def game(self) -> AbstractGame:
+        """The game the dataset was generated for, rebuilt from the manifest's parameters
+        (`nash_jax.intersection(...)`).
+
+        **Raises:** `ValueError` for a game class other than `IntersectionGame`.
+        """
+        meta = self.manifest.get("config", {}).get("game", {})
+        if meta.get("class") != "IntersectionGame":
+            raise ValueError(f"Dataset.game: cannot rebuild a {meta.get('class')!r} from its parameters")
+        from ..games._intersection import intersection
+
+        p = meta["params"]
+        return intersection(
+            int(p["n_players"]), R=p["R"], L=p["L"], W=p["W"], b=p["b"], gamma=p["gamma"],
+            theta=p["theta"], alpha=p["alpha"], vbar=p["vbar"], T=p["horizon"],
+            u_min=p["control_lower"], u_max=p["control_upper"],
+        )  # fmt: skip
+
 
 def load_dataset(
     path: str | os.PathLike,
@@ -495,9 +788,14 @@ def load_dataset(
 ) -> Dataset:
     """Read a dataset written by `generate_dataset`, verifying it.
 
-    Checks: the manifest's format; with `game`, that the dataset was generated for this
-    game (class and every parameter); every split complete; every shard present with the
-    manifest's SHA-256 and its own metadata and status counts matching the manifest.
+    Reads both formats (`FORMATS`): `nash_jax.dataset/1` (no structure arrays) and
+    `nash_jax.dataset/2`. Checks: the manifest's format; with `game`, that the dataset was
+    generated for this game (class and every parameter); every split complete; every shard
+    present with the manifest's SHA-256 and its own metadata (format, configuration hash)
+    and status counts matching the manifest; every shard holding the same arrays (the
+    structure arrays in every shard of a format-2 dataset of a game with that structure).
+    For format 2, the kept candidates of a shard beyond the manifest's `kept` count get
+    `status` `SURPLUS`, as format 1 stores them.
 
     **Arguments:**
     - `path`: the dataset directory.
@@ -513,6 +811,9 @@ def load_dataset(
     root = Path(path)
     manifest = _read_manifest(root)
     config = manifest.get("config", {})
+    fmt = manifest["format"]
+    config_sha = _config_sha256(config) if fmt == FORMAT else None
+    structure = fmt == FORMAT and config.get("structure") is not None
     if game is not None:
         diff = _differences(config.get("game"), _plain(game_metadata(game)))
         if diff:
@@ -543,10 +844,32 @@ def load_dataset(
             meta = json.loads(str(arrays.pop("meta")))
             if meta.get("split") != name or meta.get("shard") != entry["shard"]:
                 raise ValueError(f"load_dataset: shard {entry['file']} holds {meta.get('split')!r} shard {meta.get('shard')}")
-            status = arrays["status"]
+            if meta.get("format", FORMAT_1) != fmt or meta.get("config_sha256") != config_sha:
+                raise ValueError(
+                    f"load_dataset: shard {entry['file']} of split {name!r} was written for "
+                    f"another dataset (format {meta.get('format')!r}, configuration hash "
+                    f"{meta.get('config_sha256')}; manifest: {fmt!r}, {config_sha})"
+                )
+            if structure and not set(STRUCTURE_FIELDS) <= set(arrays):
+                raise ValueError(
+                    f"load_dataset: shard {entry['file']} of split {name!r} lacks the "
+                    f"co-state structure arrays {list(STRUCTURE_FIELDS)}"
+                )
+            status = np.array(arrays["status"])
+            if fmt == FORMAT:  # surplus is the manifest's: the first `kept` kept ones stay
+                kept = np.flatnonzero(status == KEPT)
+                if kept.size != entry["kept"] + entry["surplus"]:
+                    raise ValueError(f"load_dataset: shard {entry['file']}: kept count differs from the manifest")
+                status[kept[entry["kept"]:]] = SURPLUS
+                arrays["status"] = status
             for key, code in (("kept", KEPT), ("failed", NOT_CONVERGED), ("collided", COLLISION), ("surplus", SURPLUS)):
                 if int(np.sum(status == code)) != entry[key]:
                     raise ValueError(f"load_dataset: shard {entry['file']}: {key} count differs from the manifest")
+            if parts and set(arrays) != set(parts[0]):
+                raise ValueError(
+                    f"load_dataset: shard {entry['file']} of split {name!r} holds other arrays "
+                    f"than the split's first shard ({sorted(set(arrays) ^ set(parts[0]))})"
+                )
             keep = slice(None) if include_rejected else status == KEPT
             parts.append({k: a[keep] for k, a in arrays.items()})
         splits[name] = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]} if parts else {}

@@ -232,8 +232,7 @@ def fit_costate_structure(
     P = costates.shape[2]
     if P != game.n_players:
         raise ValueError(f"fit_costate_structure: costates have {P} players, the game {game.n_players}")
-    v_index = [ps[1] for ps in game.player_states]
-    lam_v = np.stack([costates[:, :, i, v_index[i]] for i in range(P)], axis=-1)  # (N, K, P)
+    lam_v = _speed_costates(costates, game)  # (N, K, P)
 
     # rows = (trajectory, player)
     t_rows = np.repeat(ts, P, axis=0)  # (N P, K)
@@ -269,6 +268,20 @@ def fit_costate_structure(
     y[~finite] = np.nan
     y = y.reshape(N, P, 4)
 
+    return _structure(y, ts, lam_v, controls, game)
+
+
+def _speed_costates(costates, game: AbstractGame) -> np.ndarray:
+    """`lambda_i[v_i]` of co-states `(N, K, P, n)`, `(N, K, P)`."""
+    v_index = [ps[1] for ps in game.player_states]
+    return np.stack([costates[:, :, i, v_index[i]] for i in range(len(v_index))], axis=-1)
+
+
+def _structure(y, ts, lam_v, controls, game: AbstractGame) -> CostateStructure:
+    """The `CostateStructure` of the structures `y (N, P, 4)` of trajectories with speed
+    co-states `lam_v (N, K, P)` on `ts (N, K)`: the reconstruction errors."""
+    alpha, T = _constants(game)
+    N, K, P = lam_v.shape
     _, lv_hat = reconstruct_costate(y, ts, game)  # (N, K, P)
     resid = lv_hat - lam_v
     rss = np.sum(resid**2, axis=1)
@@ -376,13 +389,19 @@ def structure_report(
     - `mask`: `(N,)` trajectories to include (e.g. `Equilibria.converged`); default all.
     - `control_tol`: m/s^2 (default 0.2).
     - `sample_index`: grid indices to count as samples (e.g. the paper's T0, every 10th
-      point of the 301-point grid); default every grid point.
+      point of the 301-point grid), `(S,)` for every trajectory or `(N, S)` per trajectory
+      (a loaded split's `grid_index`); default every grid point.
     """
     N = structure.y.shape[0]
     mask = np.ones(N, bool) if mask is None else np.asarray(mask, bool)
-    err = structure.control_error[mask]
+    err = structure.control_error
     if sample_index is not None:
-        err = err[:, np.asarray(sample_index)]
+        index = np.asarray(sample_index)
+        if index.ndim == 2:
+            err = np.take_along_axis(err, index[:, :, None], axis=1)
+        else:
+            err = err[:, index]
+    err = err[mask]
     ok = err <= control_tol
     out = {
         "trajectories": int(mask.sum()),
@@ -426,6 +445,27 @@ def restrict_structure(y, t, horizon: float) -> np.ndarray:
         ],
         axis=-1,
     )
+
+
+def split_structure(split: dict, game: AbstractGame) -> CostateStructure:
+    """The `CostateStructure` of a loaded split's trajectories, with its reconstruction
+    errors: from the stored `structure_y` where the shards hold it (datasets of format
+    `nash_jax.dataset/2`; the errors are recomputed from it, which is cheap), else
+    `fit_costate_structure` on the split's `ts`, `costates`, `controls` (about 10 ms per
+    trajectory on the 2-core CPU).
+
+    **Arguments:**
+    - `split`: a split of `load_dataset` (`ds["train"]`).
+    - `game`: the intersection game.
+
+    **Returns:** a `CostateStructure` (`control_error` against the stored controls).
+    """
+    if "structure_y" not in split:
+        return fit_costate_structure(split["ts"], split["costates"], split["controls"], game)
+    ts = np.asarray(split["ts"], dtype=float)
+    lam_v = _speed_costates(np.asarray(split["costates"], dtype=float), game)
+    y = np.asarray(split["structure_y"], dtype=float)
+    return _structure(y, ts, lam_v, split["controls"], game)
 
 
 def trajectory_structure(split: dict, game: AbstractGame) -> np.ndarray:
