@@ -80,6 +80,19 @@ def lane_mesh() -> Mesh | None:
     return Mesh(np.asarray(devices), (LANE_AXIS,))
 
 
+MIN_SLOTS = 16
+"""Smallest lane batch `solve` compiles for."""
+
+
+def _bucket(lanes: int, batch_size: int | None) -> int:
+    """Slots for `lanes` lanes: the next power of two (at least `MIN_SLOTS`), capped at
+    `batch_size`. Small solves of different sizes (dataset shards, active-learning picks)
+    then share a few compiled programs instead of compiling one per size; the extra slots
+    recompute live lanes, whose results are dropped."""
+    slots = max(MIN_SLOTS, 1 << max(lanes - 1, 0).bit_length())
+    return slots if batch_size is None else min(batch_size, slots)
+
+
 def _round_up(size: int, mesh: Mesh | None) -> int:
     """`size` rounded up to a multiple of the mesh's device count."""
     count = 1 if mesh is None else mesh.size
@@ -367,7 +380,7 @@ def solve(
     lane_t0 = np.repeat(t0, G)
     lane_u = np.tile(guesses, (N, 1))
     # slots: enough for the first tier; later (smaller) tiers queue through them
-    slots = N * tiers[0].shape[0] if batch_size is None else min(batch_size, N * tiers[0].shape[0])
+    slots = _bucket(N * tiers[0].shape[0], batch_size)
     mesh = lane_mesh()
     slots = _round_up(slots, mesh)  # every device gets as many lanes
     active = active_components(game)
@@ -412,7 +425,7 @@ def solve(
     y_best = _take(y, np.arange(N) * G + best)
     ts, states, costates, controls, dense_values, res = _map_batches(
         lambda a, b, c: _dense(game, options, active, mesh, a, b, c),
-        _round_up(min(slots, N), mesh), mesh, x0, t0, y_best,
+        _round_up(min(slots, _bucket(N, batch_size)), mesh), mesh, x0, t0, y_best,
     )  # fmt: skip
     # the full system must hold too (this also guards the active-component detection)
     converged = converged & (res < options.tol)

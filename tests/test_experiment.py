@@ -22,7 +22,7 @@ def dataset(tmp_path_factory):
     splits = (
         SplitSpec("train", 8, 1),
         SplitSpec("acquisition", 16, 2),
-        SplitSpec("test", 6, 3, reject_collisions=True, fill=True),
+        SplitSpec("test", 6, 3, reject_collisions=True),
         SplitSpec("validation", 5, 4),
     )
     generate_dataset(root, game, splits, shard_size=64)
