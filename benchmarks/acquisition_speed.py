@@ -2,13 +2,17 @@
 times after compilation, on the CPU).
 
     python benchmarks/acquisition_speed.py [--candidates 50] [--repeats 30] [--runs 20]
+        [--model OUT/models/static-0060.eqx]
 
 Scores `--candidates` Latin-hypercube states of X0 at every time of T0 (31 start times)
 with a freshly initialised co-state network (the cost does not depend on the weights):
 one model (`acquisition_scores`) and `--runs` stacked models at once
 (`acquisition_scores_many`, as the active learner calls it). Prints and writes
 `benchmarks/results/acquisition_speed.json`: compile time (first call) and the median /
-min of `--repeats` further calls.
+min of `--repeats` further calls. With `--model` (a checkpoint of trained co-state networks,
+e.g. from `nash-jax reproduce --quick`), also how the ranking of its first network's scores
+depends on the RK4 step count (Spearman correlation with 300 steps, overlap of the top-10
+states), the basis of `DEFAULT_STEPS`.
 """
 
 import argparse
@@ -43,6 +47,7 @@ def main() -> None:
     p.add_argument("--candidates", type=int, default=50)
     p.add_argument("--repeats", type=int, default=30)
     p.add_argument("--runs", type=int, default=20)
+    p.add_argument("--model", type=Path, default=None)
     p.add_argument("--out", type=Path, default=Path("benchmarks/results/acquisition_speed.json"))
     args = p.parse_args()
     game = nash_jax.intersection()
@@ -55,13 +60,37 @@ def main() -> None:
     x0_many = np.broadcast_to(x0, (args.runs,) + x0.shape)
     many = _time(lambda: acquisition_scores_many(stacked, game, x0_many, times), max(args.repeats // 5, 3))
     report = {
-        "command": f"python benchmarks/acquisition_speed.py --candidates {args.candidates} --repeats {args.repeats} --runs {args.runs}",
+        "command": f"python benchmarks/acquisition_speed.py --candidates {args.candidates} --repeats {args.repeats} --runs {args.runs}"
+        + (f" --model {args.model}" if args.model else ""),
         "machine": f"{platform.machine()}, {jax.devices()[0].platform}, {jax.device_count()} device(s)",
         "candidates": args.candidates,
         "start_times": int(len(times)),
         "one_model": {"first_call_s": one[0], "median_s": one[1], "min_s": one[2]},
         f"{args.runs}_models": {"first_call_s": many[0], "median_s": many[1], "min_s": many[2]},
     }
+    if args.model is not None:
+        import equinox as eqx
+        from scipy import stats
+
+        from nash_jax.learn import load_models
+
+        trained, _ = load_models(args.model)
+        first = jax.tree.map(lambda a: a[0] if eqx.is_array(a) else a, trained)
+        x7 = nash_jax.latin_hypercube(game, args.candidates, seed=7)
+        scores = {k: np.asarray(acquisition_scores(first.structure, game, x7, times, steps=k)) for k in (25, 50, 100, 300)}
+
+        def top(s, k=10):
+            return set(np.argsort(-s.max(axis=1))[:k].tolist())
+
+        report["ranking_vs_300_steps"] = {
+            k: {
+                "spearman": float(stats.spearmanr(scores[k][:, :-1].ravel(), scores[300][:, :-1].ravel()).statistic),
+                "top10_overlap": len(top(scores[k]) & top(scores[300])),
+                "seconds": _time(lambda k=k: acquisition_scores(first.structure, game, x7, times, steps=k), 5)[1],
+            }
+            for k in (25, 50, 100)
+        }
+        report["model"] = str(args.model)
     print(json.dumps(report, indent=1))
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(report, indent=1) + "\n")

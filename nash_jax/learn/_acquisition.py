@@ -34,8 +34,12 @@ from .._integrate import RK4, integrate_fixed
 from .._pmp import costate_dynamics, equilibrium_controls
 from ._structured_costate import structured_costate
 
-DEFAULT_STEPS = 100
-"""RK4 steps on `[t0, T]` of the forward roll-out and the backward co-state integration."""
+DEFAULT_STEPS = 50
+"""RK4 steps on `[t0, T]` of the forward roll-out and the backward co-state integration
+(0.06 s on the full horizon). Measured on 50 states x 31 start times scored by a trained
+co-state network (docs/RESULTS.md): against 300 steps, Spearman rank correlation 0.993 and 9
+of the 10 top-ranked states the same (100 steps: 0.999, 10 of 10), at about half the time
+of 100 steps."""
 
 
 def _own_indices(game: AbstractGame) -> tuple[np.ndarray, np.ndarray]:
@@ -52,10 +56,9 @@ def _own_indices(game: AbstractGame) -> tuple[np.ndarray, np.ndarray]:
 def _full_costate(game, lam_d, lam_v):
     """`(P, n)` co-states: player `i`'s own `(d_i, v_i)` entries, the others zero."""
     d_idx, v_idx = _own_indices(game)
-    P = game.n_players
-    lam = jnp.zeros((P, game.state_dim), lam_d.dtype)
-    lam = lam.at[np.arange(P), d_idx].set(lam_d)
-    return lam.at[np.arange(P), v_idx].set(lam_v)
+    eye = np.eye(game.state_dim)
+    # one-hot rows (constants) rather than a scatter: cheaper in the vmapped RK4 stages
+    return lam_d[:, None] * eye[d_idx] + lam_v[:, None] * eye[v_idx]
 
 
 def predicted_costate_trajectory(
