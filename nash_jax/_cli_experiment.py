@@ -79,7 +79,7 @@ def _run(out: Path, data: Path, config) -> int:
 
     try:
         summary = run_experiment(out, data, nash_jax.intersection(), config, log=_log)
-    except ValueError as e:
+    except (ValueError, FileNotFoundError) as e:
         raise _UsageError(str(e)) from None
     report = out / "report"
     print((report / "RESULTS.md").read_text())

@@ -158,3 +158,19 @@ def test_interpolated_samples_of_late_starts(dataset) -> None:
     # the end of the horizon is a grid point: exact terminal state and value
     np.testing.assert_allclose(s["grid_states"][:, -1], np.asarray(eq.states)[:, -1], rtol=1e-12)
     np.testing.assert_allclose(s["grid_values"][:, -1], np.asarray(nash_jax.data.cost_to_go(eq, game))[:, -1], rtol=1e-12)
+
+
+def test_experiment_command_line(dataset, uninterrupted, tmp_path, capsys) -> None:
+    from nash_jax.cli import main
+
+    root, _ = dataset
+    out, _ = uninterrupted
+    args = ["--sizes", "3,5", "--runs", "2", "--max-epochs", "30"]
+    assert main(["experiment", "--data", str(tmp_path / "none"), "--out", str(tmp_path / "e"), *args]) == 2
+    assert "manifest" in capsys.readouterr().err
+    assert main(["experiment", "--data", str(root), "--out", str(tmp_path / "e"), "--sizes", "5,3"]) == 2
+    assert "increasing" in capsys.readouterr().err
+    assert main(["experiment", "--data", str(root), "--out", str(tmp_path / "e"), "--methods", "value,active"]) == 2
+    # the CLI's Alg. 1 settings (50 candidates, 10 picks) differ from CONFIG's: refused
+    assert main(["experiment", "--data", str(root), "--out", str(out), *args]) == 2
+    assert "another configuration" in capsys.readouterr().err
