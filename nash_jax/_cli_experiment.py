@@ -17,10 +17,12 @@ from pathlib import Path
 
 QUICK = {
     "splits": {"train": 100, "acquisition": 150, "test": 100, "validation": 60},
+    "shard_size": 64,
     "config": {"sizes": (20, 40, 60), "runs": 5, "max_epochs": 3000},
 }
-"""`reproduce --quick`: split sizes and experiment settings (small enough for about ten
-minutes on the 2-core CPU; docs/RESULTS.md)."""
+"""`reproduce --quick`: split sizes, shard size (small, so the test split's top-up round
+for states whose equilibrium collides is small too) and experiment settings (small enough
+for about ten minutes on the 2-core CPU; docs/RESULTS.md)."""
 
 
 def _int_list(text: str) -> tuple[int, ...]:
@@ -123,7 +125,8 @@ def _reproduce(args) -> int:
         _log(f"  data: {entry['split']} shard {entry['shard']}: {entry['count']} states "
              f"({entry['failed']} not converged, {entry['collided']} colliding)")  # fmt: skip
 
-    nash_jax.generate_dataset(out / "data", nash_jax.intersection(), splits, progress=progress)
+    shard_size = QUICK["shard_size"] if args.quick else 256
+    nash_jax.generate_dataset(out / "data", nash_jax.intersection(), splits, shard_size=shard_size, progress=progress)
     _log(f"data ready ({time.perf_counter() - start:.0f} s)")
     code = _run(out / "experiment", out / "data", config)
     _log(f"reproduce: done in {time.perf_counter() - start:.0f} s")
