@@ -26,6 +26,7 @@ warm-started.
 
 import dataclasses
 import hashlib
+import io
 import json
 import time
 from pathlib import Path
@@ -200,8 +201,6 @@ def _save_active(out: Path, models, state: _active.ActiveState) -> None:
         arrays[f"chosen/{r}"] = np.asarray(chosen, dtype=float).reshape(-1, 2)
         for key, a in (samples or {}).items():
             arrays[f"samples/{r}/{key}"] = a
-    import io
-
     buf = io.BytesIO()
     np.savez(buf, **arrays)
     _atomic_write(out / "active" / f"iter-{k:03d}.npz", buf.getvalue())

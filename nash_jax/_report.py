@@ -1,6 +1,7 @@
 """The experiment's report: statistics, the paper's Fig. 3 and Fig. 4, and RESULTS.md
 (see `nash_jax._experiment`)."""
 
+import io
 import json
 from pathlib import Path
 
@@ -11,6 +12,7 @@ from matplotlib.figure import Figure
 from scipy import stats
 
 from .data._dataset import _atomic_write
+from .data._grid import collisions
 
 _COLORS = {"value": "tab:blue", "static": "tab:green", "active": "tab:orange"}
 _LABELS = {"value": "value network", "static": "co-state network (static)", "active": "co-state network (active)"}
@@ -66,8 +68,6 @@ def summarise(records: dict, sizes) -> dict:
 
 
 def _save(fig: Figure, path: Path) -> None:
-    import io
-
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=120)
     _atomic_write(path, buf.getvalue())
@@ -183,8 +183,6 @@ def write_report(out: Path, ctx, config, *, wall_seconds: float) -> dict:
     plot_costate_errors(summary, report / "fig3b_costate_error.png")
     size = config.figure_size or (250 if 250 in config.sizes else config.sizes[-1])
     zone = np.asarray(ctx.game.collision_zone(), float)
-    from .data._grid import collisions
-
     panels = [("ground truth (BVP)", ctx.test["states"], collisions(ctx.game, ctx.test["states"]))]
     for method in config.methods:
         path = out / "models" / f"{method}-{size:04d}.eqx"
