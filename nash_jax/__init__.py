@@ -26,6 +26,14 @@ from ._pmp import (
     pmp_vector_field as pmp_vector_field,
     terminal_costates as terminal_costates,
 )
+from ._differentiable import (
+    DifferentiableEquilibrium as DifferentiableEquilibrium,
+    ValueGradients as ValueGradients,
+    differentiable_equilibria as differentiable_equilibria,
+    differentiable_equilibrium as differentiable_equilibrium,
+    value_gradients as value_gradients,
+)
+from ._inverse import GameFit as GameFit, fit_game as fit_game
 from ._shooting import (
     MultipleShooting as MultipleShooting,
     ShootingNewton as ShootingNewton,

@@ -1,0 +1,586 @@
+"""Differentiable open-loop Nash equilibria: a Newton polish of a known equilibrium with
+its derivative by the implicit function theorem.
+
+`nash_jax.solve` makes discrete, host-side choices (guess tiers, continuous batching, the
+lowest-cost equilibrium). Given its answer as a warm start, `differentiable_equilibrium`
+re-converges the *full* shooting system (every co-state entry, so that the co-states on the
+other players' states are differentiable too) by Newton's method, and attaches the
+derivative of the root `y*(p)` of `F(y, p) = 0`, `p = (game, x0, t0)`:
+
+    dy*/dp . dp = -F_y^{-1} (F_p . dp),
+
+as a `custom_jvp`. `F_p . dp` is one forward-mode pass of the residual in the parameters;
+the solve with `F_y` reuses the structure `ShootingNewton` exploits: per-segment Jacobians
+and condensing to one `(m, m)` system in the initial co-states. The Newton iterations are
+never differentiated. Reverse mode (`jax.grad`) transposes the same linear rule.
+
+The outputs (states, co-states and controls at every RK4 step, and each player's value
+with its running loss as an RK4 quadrature state) are then computed from `y*` by ordinary
+autodiff, so they are the exact derivatives of the discrete solution functional.
+"""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float, Int, PyTree, Scalar
+
+from ._game import AbstractGame
+from ._integrate import pack, segment_trajectory, unpack
+from ._pmp import equilibrium_controls, hamiltonians
+from ._shooting import MultipleShooting, ShootingUnknowns
+from ._solve import SolverOptions
+from ._x64 import enable_x64
+
+_MAX_CONDITION = 1e12
+"""Tangent systems with a larger condition number are flagged (`gradient_ok=False`)."""
+
+
+class DifferentiableEquilibrium(eqx.Module):
+    """One open-loop Nash equilibrium whose every field is differentiable in the game's
+    float fields, the initial state and the initial time (leading batch axes under `vmap`).
+
+    Fields (`K` grid points, `P` players, `n` state entries):
+    - `x0 (n,)`, `t0 ()`: the game solved, on `[t0, T]`.
+    - `ts (K,)`: the grid `linspace(t0, T, K)` (every RK4 step). It moves with `t0`, so a
+      derivative in `t0` of a grid field is that of the solution at the moving grid point.
+    - `states (K, n)`, `costates (K, P, n)` (SPEC.md's sign), `controls (K, P)`.
+    - `values (P,)`: each player's cost, the running losses integrated by the same RK4
+      steps plus the terminal loss.
+    - `residual ()`: max-abs shooting residual of the full system at Newton's last
+      evaluation (the returned root is one Newton step beyond it, so more accurate).
+    - `converged ()`: `residual < tol`.
+    - `condition ()`: 2-norm condition number of the condensed `(m, m)` tangent system.
+    - `gradient_ok ()`: converged, finite Jacobians and `condition <= max_condition`. Where
+      it is False every field is held constant under differentiation (its derivatives are
+      exactly zero, never NaN), so such a sample drops out of a batched gradient; its values
+      are those of the last Newton iterate (or of the warm start, if Newton diverged) and
+      are for diagnosis only.
+    - `iterations ()`: Newton iterations of the polish.
+    """
+
+    x0: Float[Array, " n"]
+    t0: Float[Array, ""]
+    ts: Float[Array, " K"]
+    states: Float[Array, "K n"]
+    costates: Float[Array, "K P n"]
+    controls: Float[Array, "K P"]
+    values: Float[Array, " P"]
+    residual: Float[Array, ""]
+    converged: Bool[Array, ""]
+    condition: Float[Array, ""]
+    gradient_ok: Bool[Array, ""]
+    iterations: Int[Array, ""]
+
+
+# ---------------------------------------------------------------------------------------
+# The linearised shooting system and its structured solve
+# ---------------------------------------------------------------------------------------
+
+
+class _Linearisation(eqx.Module):
+    """The shooting Jacobian `F_y` at a point, condensed: segment Jacobians `G_j`, the
+    terminal block `C`, the propagated co-state sensitivities `S_j` and the `(m, m)`
+    matrix `K = C G_{M-1} S_{M-1}`."""
+
+    jacs: Float[Array, "M d d"]
+    c_jac: Float[Array, "m d"]
+    S_rest: Float[Array, "M-1 d m"]
+    K: Float[Array, "m m"]
+
+
+def _linearise(
+    shooting: MultipleShooting, y: ShootingUnknowns, x0, t0
+) -> tuple[_Linearisation, Array, Array]:
+    """The condensed Jacobian at `y`, and the residual `(defects (M-1, d), terminal (m,))`
+    there (one sweep of forward-mode segment Jacobians)."""
+    zs = shooting.node_states(y, x0)
+    h = shooting.segment_duration(t0)
+
+    def flow_and_jac(z):
+        jac, end = jax.jacfwd(lambda w: (shooting._flow(w, h),) * 2, has_aux=True)(z)
+        return end, jac
+
+    ends, jacs = jax.vmap(flow_and_jac)(zs)
+    defects = ends[:-1] - zs[1:]
+    terminal = shooting.terminal_residual(ends[-1])
+    c_jac = jax.jacfwd(shooting.terminal_residual)(ends[-1])
+    n, d = x0.shape[0], zs.shape[-1]
+    m = d - n
+    S0 = jnp.zeros((d, m), zs.dtype).at[n:, :].set(jnp.eye(m, dtype=zs.dtype))
+
+    def propagate(S, G):
+        nxt = G @ S
+        return nxt, nxt
+
+    S_last, S_rest = jax.lax.scan(propagate, S0, jacs[:-1])
+    K = c_jac @ (jacs[-1] @ S_last)
+    return _Linearisation(jacs, c_jac, S_rest, K), defects, terminal
+
+
+def _solve_linear(lin: _Linearisation, defects, terminal) -> ShootingUnknowns:
+    """The `dy` with `F_y dy = -(defects, terminal)`, by condensing (as
+    `MultipleShooting.newton_correction`). Linear in the right-hand side, so JAX
+    transposes it for reverse mode."""
+    d = lin.jacs.shape[-1]
+
+    def propagate(s, inputs):
+        G, r = inputs
+        nxt = G @ s + r
+        return nxt, nxt
+
+    s0 = jnp.zeros(d, defects.dtype)
+    s_last, s_rest = jax.lax.scan(propagate, s0, (lin.jacs[:-1], defects))
+    k = terminal + lin.c_jac @ (lin.jacs[-1] @ s_last)
+    a = jnp.linalg.solve(lin.K, -k)
+    dnodes = jnp.einsum("jdp,p->jd", lin.S_rest, a) + s_rest
+    return ShootingUnknowns(a, dnodes)
+
+
+# ---------------------------------------------------------------------------------------
+# The root, with its implicit derivative
+# ---------------------------------------------------------------------------------------
+
+
+def _shooting(game, options: SolverOptions) -> MultipleShooting:
+    return MultipleShooting(game, options.num_segments, options.steps_per_segment)
+
+
+def _max_abs(defects, terminal):
+    r = jnp.maximum(jnp.max(jnp.abs(defects)), jnp.max(jnp.abs(terminal)))
+    return jnp.where(jnp.isfinite(r), r, jnp.inf)
+
+
+class _NewtonCarry(eqx.Module):
+    y: ShootingUnknowns  # the last point evaluated
+    lin: _Linearisation  # the condensed Jacobian there
+    residual: Scalar  # the max-abs residual there
+    y_next: ShootingUnknowns  # the next point to evaluate
+    evaluations: Array
+    done: Array
+
+
+def _newton(shooting, y0, x0, t0, *, tol, max_iterations, max_step, backtracking, armijo=1e-4):
+    """Newton on the shooting system from `y0` until the max-abs residual is below `tol`
+    (or `max_iterations` steps), with `ShootingNewton`'s step control (the correction
+    scaled to at most `max_step` per unknown, then Armijo backtracking over the trial
+    fractions `backtracking`).
+
+    As `ShootingNewton`, it takes the step from the first point whose residual is below
+    `tol` too: the returned root is then accurate to about the square of `tol` (roundoff
+    permitting), so central differences of the polished solution resolve derivatives far
+    below `tol / h`. The condensed Jacobian returned is the one of that last point (one
+    converged Newton step away, a relative difference of the order of `tol`).
+
+    **Returns:** `(y, linearisation, residual, steps)`, `residual` the max-abs residual
+    of the last point evaluated (before the final step).
+    """
+    zeros_lin = jax.eval_shape(lambda: _linearise(shooting, y0, x0, t0)[0])
+    zeros_lin = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), zeros_lin)
+    fractions = jnp.asarray(backtracking, x0.dtype)
+
+    def merit(y):
+        defects, terminal = shooting.residual(y, (x0, t0))
+        m = jnp.sum(defects**2) + jnp.sum(terminal**2)
+        return jnp.where(jnp.isfinite(m), m, jnp.inf)
+
+    def body(c: _NewtonCarry) -> _NewtonCarry:
+        y = c.y_next
+        lin, defects, terminal = _linearise(shooting, y, x0, t0)
+        residual = _max_abs(defects, terminal)
+        done = (residual < tol) | (c.evaluations >= max_iterations) | ~jnp.isfinite(residual)
+        dy = _solve_linear(lin, defects, terminal)
+        size = jnp.max(jnp.array([jnp.max(jnp.abs(a)) for a in jax.tree.leaves(dy)]))
+        scale = jnp.minimum(1.0, max_step / size)
+        if len(backtracking) > 1:
+            lengths = scale * fractions
+            trials = jax.vmap(lambda s: merit(jax.tree.map(lambda a, b: a + s * b, y, dy)))(lengths)
+            here = jnp.sum(defects**2) + jnp.sum(terminal**2)
+            accept = trials <= (1.0 - 2 * armijo * lengths) * here
+            scale = lengths[jnp.where(jnp.any(accept), jnp.argmax(accept), len(backtracking) - 1)]
+        y_next = jax.tree.map(lambda a, b: a + scale * b, y, dy)
+        return _NewtonCarry(y, lin, residual, y_next, c.evaluations + 1, done)
+
+    init = _NewtonCarry(y0, zeros_lin, jnp.asarray(jnp.inf, x0.dtype), y0, jnp.array(0), jnp.array(False))
+    out = jax.lax.while_loop(lambda c: ~c.done, body, init)
+    converged = out.residual < tol
+    y = jax.tree.map(lambda a, b: jnp.where(converged, a, b), out.y_next, out.y)
+    return y, out.lin, out.residual, out.evaluations - 1 + converged
+
+
+def _polish(game, x0, t0, y_warm, *, options, tol, max_iterations, max_condition):
+    """Newton on the full shooting system from `y_warm`; the root, its diagnostics and
+    the condensed Jacobian there (entries of a flagged sample replaced by harmless ones).
+
+    Plain Newton with `options.max_step` as step limit, no backtracking: the warm start is
+    an equilibrium (of nearby parameters), where Newton converges quadratically; choosing
+    and reaching an equilibrium from afar is `nash_jax.solve`'s job. (Backtracking would
+    also cost compile time in every differentiated program.)"""
+    shooting = _shooting(game, options)
+    y, lin, residual, iterations = _newton(
+        shooting, y_warm, x0, t0, tol=tol, max_iterations=max_iterations,
+        max_step=options.max_step, backtracking=(1.0,),
+    )  # fmt: skip
+    finite_y = jnp.all(jnp.array([jnp.all(jnp.isfinite(a)) for a in jax.tree.leaves(y)]))
+    # where Newton diverged, fall back to the warm start (its finite entries), so that the
+    # outputs, and their (masked) derivatives, stay finite
+    fallback = jax.tree.map(lambda b: jnp.where(jnp.isfinite(b), b, 0.0), y_warm)
+    y = jax.tree.map(lambda a, b: jnp.where(finite_y, a, b), y, fallback)
+    converged = finite_y & (residual < tol)
+    finite = jnp.all(jnp.isfinite(lin.jacs)) & jnp.all(jnp.isfinite(lin.K))
+    K = jnp.where(finite, lin.K, jnp.eye(lin.K.shape[0], dtype=lin.K.dtype))
+    condition = jnp.linalg.cond(K)
+    condition = jnp.where(finite & jnp.isfinite(condition), condition, jnp.inf)
+    ok = converged & finite & (condition <= max_condition)
+    # a flagged sample's tangent system: zero Jacobians and K = I keep every tangent and
+    # cotangent finite (and they are masked to zero anyway)
+    lin = _Linearisation(
+        jacs=jnp.where(ok, lin.jacs, 0.0),
+        c_jac=jnp.where(ok, lin.c_jac, 0.0),
+        S_rest=jnp.where(ok, lin.S_rest, 0.0),
+        K=jnp.where(ok, K, jnp.eye(K.shape[0], dtype=K.dtype)),
+    )
+    diagnostics = (residual, converged, condition, ok, iterations)
+    return y, diagnostics, lin
+
+
+@eqx.filter_custom_jvp
+def _root(game, x0, t0, y_warm, **settings):
+    y, diagnostics, _ = _polish(game, x0, t0, y_warm, **settings)
+    return y, diagnostics
+
+
+def _tangent_or_zeros(primal, tangent):
+    """`tangent` with symbolic zeros (`None`) materialised like `primal`."""
+    if tangent is None:
+        return jax.tree.map(jnp.zeros_like, primal)
+    return jax.tree.map(
+        lambda p, t: None if p is None else (jnp.zeros_like(p) if t is None else t),
+        primal,
+        tangent,
+        is_leaf=lambda a: a is None,
+    )
+
+
+@_root.def_jvp
+def _root_jvp(primals, tangents, **settings):
+    game, x0, t0, y_warm = primals
+    t_game, t_x0, t_t0, _ = tangents  # the warm start does not move the root
+    y, diagnostics, lin = _polish(game, x0, t0, y_warm, **settings)
+    ok = diagnostics[3]
+    diff_game, static_game = eqx.partition(game, eqx.is_inexact_array)
+    if t_game is not None:
+        t_game = eqx.filter(t_game, eqx.is_inexact_array)
+    t_diff_game = _tangent_or_zeros(diff_game, t_game)
+    t_x0 = _tangent_or_zeros(x0, t_x0)
+    t_t0 = _tangent_or_zeros(t0, t_t0)
+
+    def residual(g, x, t):
+        shooting = _shooting(eqx.combine(g, static_game), settings["options"])
+        return shooting.residual(y, (x, t))
+
+    _, (r_defects, r_terminal) = jax.jvp(residual, (diff_game, x0, t0), (t_diff_game, t_x0, t_t0))
+    dy = _solve_linear(lin, r_defects, r_terminal)
+    dy = jax.tree.map(lambda a: jnp.where(ok, a, 0.0), dy)
+    return (y, diagnostics), (dy, jax.tree.map(lambda _: None, diagnostics))
+
+
+# ---------------------------------------------------------------------------------------
+# Warm start and outputs
+# ---------------------------------------------------------------------------------------
+
+
+def _interp_columns(t_new, ts, values):
+    """Linear interpolation of every column of `values (K, ...)` at `t_new`."""
+    flat = values.reshape(values.shape[0], -1)
+    out = jax.vmap(lambda col: jnp.interp(t_new, ts, col), in_axes=1, out_axes=-1)(flat)
+    return out.reshape(*jnp.shape(t_new), *values.shape[1:])
+
+
+def _warm_unknowns(shooting: MultipleShooting, warm_start, t0) -> ShootingUnknowns:
+    """Full-system shooting unknowns from a solution on a grid, at this `t0`'s nodes
+    (linear interpolation; exact where the grids match). Never differentiated."""
+    sg = jax.lax.stop_gradient
+    ts, states, costates = sg(warm_start.ts), sg(warm_start.states), sg(warm_start.costates)
+    t0 = sg(t0)
+    h = sg(shooting.segment_duration(t0))
+    t_nodes = t0 + h * jnp.arange(1, shooting.num_segments, dtype=ts.dtype)
+    nodes = _interp_columns(t_nodes, ts, jax.vmap(pack)(states, costates))
+    costates0 = _interp_columns(t0, ts, costates).reshape(-1)
+    return ShootingUnknowns(costates0, nodes)
+
+
+def _outputs(shooting: MultipleShooting, y: ShootingUnknowns, x0, t0):
+    game = shooting.game
+    zs0 = shooting.node_states(y, x0)
+    h = shooting.segment_duration(t0)
+    zs, costs = jax.vmap(
+        lambda z: segment_trajectory(game, z, h, shooting.steps_per_segment, True)
+    )(zs0)
+    # each segment's last point repeats the next segment's first; keep the final one
+    z = jnp.concatenate([zs[:, :-1].reshape(-1, zs.shape[-1]), zs[-1, -1:]])
+    x, lam = unpack(game, z)
+    u = jax.vmap(lambda xi, li: equilibrium_controls(game, xi, li))(x, lam)
+    ts = jnp.linspace(t0, game.horizon, z.shape[0])
+    values = jnp.sum(costs, axis=0) + game.terminal_loss(zs[-1, -1, : game.state_dim])
+    return ts, x, lam, u, values
+
+
+def _check(game: AbstractGame, x0, t0, warm_start, options, tol, max_iterations):
+    n, P = game.state_dim, game.n_players
+    if not isinstance(options, SolverOptions):
+        raise ValueError(f"`options` must be a nash_jax.SolverOptions, got {type(options).__name__}")
+    if not (isinstance(tol, float) and tol > 0):
+        raise ValueError(f"`tol` must be a float > 0, got {tol!r}")
+    if isinstance(max_iterations, bool) or not isinstance(max_iterations, int) or max_iterations < 1:
+        raise ValueError(f"`max_iterations` must be an integer >= 1, got {max_iterations!r}")
+    if jnp.shape(x0) != (n,):
+        raise ValueError(f"`x0` must have shape ({n},), got {jnp.shape(x0)}")
+    if jnp.shape(t0) != ():
+        raise ValueError(f"`t0` must be a scalar, got shape {jnp.shape(t0)}")
+    for name in ("ts", "states", "costates"):
+        if not hasattr(warm_start, name):
+            raise ValueError(
+                f"`warm_start` must have `ts`, `states` and `costates` (an Equilibria row or "
+                f"a DifferentiableEquilibrium); it has no `{name}`"
+            )
+    K = jnp.shape(warm_start.ts)
+    if len(K) != 1 or K[0] < 2:
+        raise ValueError(f"`warm_start.ts` must have shape (K,) with K >= 2, got {K}")
+    if jnp.shape(warm_start.states) != (K[0], n) or jnp.shape(warm_start.costates) != (K[0], P, n):
+        raise ValueError(
+            f"`warm_start.states` / `.costates` must have shapes ({K[0]}, {n}) / "
+            f"({K[0]}, {P}, {n}), got {jnp.shape(warm_start.states)} / "
+            f"{jnp.shape(warm_start.costates)}"
+        )
+
+
+def differentiable_equilibrium(
+    game: AbstractGame,
+    x0: Float[Array, " n"],
+    t0: Float[Array, ""] | float,
+    warm_start: PyTree,
+    *,
+    options: SolverOptions = SolverOptions(),
+    tol: float = 1e-10,
+    max_iterations: int = 10,
+    max_condition: float = _MAX_CONDITION,
+) -> DifferentiableEquilibrium:
+    """The open-loop Nash equilibrium of `game` from `(x0, t0)` next to `warm_start`, as a
+    differentiable function of the game's float fields, `x0` and `t0`.
+
+    Pure JAX: `jit`, `vmap` (one state per lane), `jax.grad`, `jax.jacfwd` and
+    `jax.jacrev` all apply. The equilibrium is the one Newton reaches from `warm_start`
+    (for a batch from `nash_jax.solve`, its lowest-cost choice); derivatives are those of
+    that equilibrium, by the implicit function theorem at the converged shooting system.
+
+    **Arguments:**
+    - `game`: the game; derivatives flow to every float field (e.g. an `IntersectionGame`'s
+      `b, gamma, theta, alpha, vbar, R, L, W, control_lower, control_upper, horizon`).
+    - `x0`: initial state `(n,)`.
+    - `t0`: initial time in `[0, T)`.
+    - `warm_start`: anything with `ts (K,)`, `states (K, n)` and `costates (K, P, n)`: one
+      row of an `Equilibria` (`jax.tree.map(lambda a: a[i], eq)`), or a
+      `DifferentiableEquilibrium`. It is interpolated at the segment nodes and never
+      differentiated.
+    - `options`: `SolverOptions` for the discretisation (`num_segments`,
+      `steps_per_segment`) and Newton's step control; use those of the warm start's solve.
+    - `tol`: convergence threshold on the max-abs shooting residual (tight: the derivative
+      is that of the exact root).
+    - `max_iterations`: Newton iterations of the polish.
+    - `max_condition`: tangent systems with a larger condition number are flagged.
+
+    **Returns:** a `DifferentiableEquilibrium`; check `gradient_ok`.
+
+    **Raises:** `ValueError` for wrong shapes or settings (shapes are checked at trace time).
+    """
+    enable_x64()
+    _check(game, x0, t0, warm_start, options, tol, max_iterations)
+    dtype = jnp.float64
+    x0 = jnp.asarray(x0, dtype)
+    t0 = jnp.asarray(t0, dtype)
+    shooting = _shooting(game, options)
+    y_warm = _warm_unknowns(shooting, warm_start, t0)
+    settings = dict(
+        options=options, tol=tol, max_iterations=max_iterations, max_condition=max_condition
+    )
+    y, (residual, converged, condition, ok, iterations) = _root(
+        game, x0, t0, y_warm, **settings
+    )
+    ts, x, lam, u, values = _outputs(shooting, y, x0, t0)
+
+    def hold(a):  # a flagged sample does not move under differentiation
+        return jnp.where(ok, a, jax.lax.stop_gradient(a))
+
+    return DifferentiableEquilibrium(
+        x0=x0,
+        t0=t0,
+        ts=hold(ts),
+        states=hold(x),
+        costates=hold(lam),
+        controls=hold(u),
+        values=hold(values),
+        residual=residual,
+        converged=converged,
+        condition=condition,
+        gradient_ok=ok,
+        iterations=iterations,
+    )
+
+
+@eqx.filter_jit
+def _batched(game, x0, t0, warm_start, settings):
+    fn = lambda x, t, w: differentiable_equilibrium(game, x, t, w, **settings)  # noqa: E731
+    return jax.vmap(fn)(x0, t0, warm_start)
+
+
+def _broadcast_t0(t0, N):
+    t0 = jnp.asarray(t0, jnp.float64)
+    if t0.ndim == 0:
+        return jnp.full((N,), t0)
+    if t0.shape != (N,):
+        raise ValueError(f"`t0` must be a scalar or have shape ({N},), got {t0.shape}")
+    return t0
+
+
+def _check_batch(game, x0, t0, warm_start):
+    n = game.state_dim
+    if jnp.ndim(x0) != 2 or jnp.shape(x0)[1] != n:
+        raise ValueError(f"`x0` must have shape (N, {n}), got {jnp.shape(x0)}")
+    N = jnp.shape(x0)[0]
+    t0 = _broadcast_t0(t0, N)
+    if not isinstance(t0, jax.core.Tracer):
+        T = game.horizon
+        if not isinstance(T, jax.core.Tracer):
+            t = np.asarray(t0)
+            if not np.all(np.isfinite(t)) or np.any(t < 0) or np.any(t >= float(T)):
+                raise ValueError(f"`t0` must lie in [0, T) = [0, {float(T)}), got {t}")
+    if jnp.shape(getattr(warm_start, "ts", None))[:1] != (N,):
+        raise ValueError(f"`warm_start` must have a leading axis of N = {N} (`ts (N, K)`)")
+    return t0
+
+
+def differentiable_equilibria(
+    game: AbstractGame,
+    x0: Float[Array, "N n"],
+    t0: Float[Array, ""] | Float[Array, " N"],
+    warm_start: PyTree,
+    *,
+    options: SolverOptions = SolverOptions(),
+    tol: float = 1e-10,
+    max_iterations: int = 10,
+    max_condition: float = _MAX_CONDITION,
+) -> DifferentiableEquilibrium:
+    """`differentiable_equilibrium` over a batch (`vmap`, compiled once per shape).
+
+    **Arguments:** as `differentiable_equilibrium`, with a leading axis `N` on `x0 (N, n)`,
+    `t0` (a scalar or `(N,)`) and `warm_start` (e.g. the whole `Equilibria` from
+    `nash_jax.solve(game, x0, t0, options=options)`).
+
+    **Returns:** a `DifferentiableEquilibrium` with a leading axis `N` on every field.
+    """
+    enable_x64()
+    t0 = _check_batch(game, x0, t0, warm_start)
+    warm = _GridSolution(warm_start.ts, warm_start.states, warm_start.costates)
+    settings = dict(
+        options=options, tol=tol, max_iterations=max_iterations, max_condition=max_condition
+    )
+    return _batched(game, jnp.asarray(x0, jnp.float64), t0, warm, settings)
+
+
+class _GridSolution(eqx.Module):
+    ts: Array
+    states: Array
+    costates: Array
+
+
+# ---------------------------------------------------------------------------------------
+# Value gradients and the envelope identity
+# ---------------------------------------------------------------------------------------
+
+
+class ValueGradients(eqx.Module):
+    """Derivatives of each player's value, next to the equilibrium co-states (one state;
+    leading batch axes from `value_gradients`).
+
+    Fields (`P` players, `n` state entries):
+    - `values (P,)`.
+    - `x0 (P, n)`: `dV_i/dx0` (implicit differentiation through the equilibrium).
+    - `t0 (P,)`: `dV_i/dt0`.
+    - `game`: the game's pytree with, in every float field, `dV_i/dfield` with a leading
+      axis `P` (non-float fields are `None`).
+    - `costates0 (P, n)`: the equilibrium co-states `lambda_i(t0)` (SPEC.md's sign).
+    - `costates0_x0 (P, n, n)`: their derivative `d lambda_i(t0) / d x0` (`[i, a, b]` is
+      `d lambda_i[a] / d x0[b]`).
+    - `hamiltonians0 (P,)`: `H_i` at `t0` on the equilibrium.
+    - `gradient_ok ()`: as `DifferentiableEquilibrium.gradient_ok`.
+
+    Where the players do not interact, each player's problem is an optimal control problem
+    and the envelope identities `x0 == -costates0`, `t0 == hamiltonians0` hold. Where they
+    interact they do not: player `i`'s open-loop value also moves through the other
+    players' equilibrium controls, which `lambda_i` does not see (docs/GRADIENTS.md).
+    """
+
+    values: Float[Array, " P"]
+    x0: Float[Array, "P n"]
+    t0: Float[Array, " P"]
+    game: PyTree
+    costates0: Float[Array, "P n"]
+    costates0_x0: Float[Array, "P n n"]
+    hamiltonians0: Float[Array, " P"]
+    gradient_ok: Bool[Array, ""]
+
+
+def _value_gradients_one(game, x0, t0, warm_start, settings):
+    diff_game, static_game = eqx.partition(game, eqx.is_inexact_array)
+
+    def outputs(g, x, t):
+        eq = differentiable_equilibrium(eqx.combine(g, static_game), x, t, warm_start, **settings)
+        return (eq.values, eq.costates[0]), eq
+
+    jac, eq = jax.jacfwd(outputs, argnums=(0, 1, 2), has_aux=True)(diff_game, x0, t0)
+    (d_game, d_x0, d_t0), (_, dlam_x0, _) = jac
+    lam0 = eq.costates[0]
+    H0 = hamiltonians(game, eq.states[0], lam0, eq.controls[0])
+    return ValueGradients(
+        values=eq.values,
+        x0=d_x0,
+        t0=d_t0,
+        game=d_game,
+        costates0=lam0,
+        costates0_x0=dlam_x0,
+        hamiltonians0=H0,
+        gradient_ok=eq.gradient_ok,
+    )
+
+
+@eqx.filter_jit
+def _value_gradients_batched(game, x0, t0, warm_start, settings):
+    return jax.vmap(lambda x, t, w: _value_gradients_one(game, x, t, w, settings))(
+        x0, t0, warm_start
+    )
+
+
+def value_gradients(
+    game: AbstractGame,
+    x0: Float[Array, "N n"],
+    t0: Float[Array, ""] | Float[Array, " N"],
+    warm_start: PyTree,
+    *,
+    options: SolverOptions = SolverOptions(),
+    tol: float = 1e-10,
+    max_iterations: int = 10,
+) -> ValueGradients:
+    """Every player's value and its gradient in the initial state, the initial time and
+    every float field of the game (forward mode, `jax.jacfwd`), with the
+    equilibrium co-states and Hamiltonians at `t0` to compare against (envelope identity).
+
+    **Arguments:** as `differentiable_equilibria` (a batch with leading axis `N`).
+
+    **Returns:** a `ValueGradients` with a leading axis `N`.
+    """
+    enable_x64()
+    t0 = _check_batch(game, x0, t0, warm_start)
+    warm = _GridSolution(warm_start.ts, warm_start.states, warm_start.costates)
+    settings = dict(options=options, tol=tol, max_iterations=max_iterations)
+    return _value_gradients_batched(game, jnp.asarray(x0, jnp.float64), t0, warm, settings)
