@@ -48,7 +48,8 @@ from typing import Any
 import numpy as np
 
 import nash_jax  # first: it sets XLA flags before JAX starts its backend
-from nash_jax._differentiable import differentiable_equilibria, value_gradients
+from nash_jax import differentiable_equilibria, value_gradients
+from nash_jax._differentiable import _GridSolution
 
 import equinox as eqx  # noqa: E402
 import jax  # noqa: E402
@@ -107,7 +108,7 @@ def _grad_of_values(game, x0, t0, warm):
 
     def total(d, x):
         eq = jax.vmap(
-            lambda xi, ti, wi: nash_jax._differentiable.differentiable_equilibrium(
+            lambda xi, ti, wi: nash_jax.differentiable_equilibrium(
                 eqx.combine(d, static), xi, ti, wi
             )
         )(x, t0, warm)
@@ -125,7 +126,7 @@ def cost(args) -> dict[str, Any]:
     )
     eq = solved[0]
     t0 = jnp.zeros(args.n)
-    warm = nash_jax._differentiable._GridSolution(eq.ts, eq.states, eq.costates)
+    warm = _GridSolution(eq.ts, eq.states, eq.costates)
     x0 = jnp.asarray(X)
     t_fwd, fwd_first = _median_time(
         lambda: differentiable_equilibria(game, x0, t0, eq).values, args.repeats
@@ -197,7 +198,8 @@ def accuracy(game, X, T0, parameters) -> dict[str, Any]:
             return (values(x=X + e) - values(x=X - e)) / (2 * h)
         if kind == "t0":
             return (values(t=T0 + h) - values(t=T0 - h)) / (2 * h)
-        return (values(_with(game, name, entry, h)) - values(_with(game, name, entry, -h))) / (2 * h)
+        plus, minus = _with(game, name, entry, h), _with(game, name, entry, -h)
+        return (values(plus) - values(minus)) / (2 * h)
 
     def implicit(key):
         kind, name, entry, _ = inputs[key]
@@ -220,7 +222,9 @@ def accuracy(game, X, T0, parameters) -> dict[str, Any]:
         bad = ok & (rel > RTOL)
         if bad.any():
             small = _rel(implicit(key), central(key, 0.1), g.values)
-            recheck[key] = {str(int(i)): [float(rel[i]), float(small[i])] for i in np.flatnonzero(bad)}
+            recheck[key] = {
+                str(int(i)): [float(rel[i]), float(small[i])] for i in np.flatnonzero(bad)
+            }
     within = {k: float(np.mean(v[ok] <= RTOL)) for k, v in rows.items()}
     worst = {k: float(np.max(v[ok])) if ok.any() else None for k, v in rows.items()}
     every = np.all(np.stack([v for v in rows.values()]) <= RTOL, axis=0)
@@ -247,7 +251,8 @@ def _quantiles(a):
     if a.size == 0:
         return None
     q = np.quantile(a, [0.0, 0.25, 0.5, 0.75, 1.0])
-    return {"count": int(a.size), **{k: float(v) for k, v in zip(["min", "q25", "median", "q75", "max"], q)}}
+    names = ["min", "q25", "median", "q75", "max"]
+    return {"count": int(a.size), **{k: float(v) for k, v in zip(names, q)}}
 
 
 def _example(g, gap, order, ok, X, T0):
@@ -321,7 +326,8 @@ def main(argv=None) -> None:
         result["accuracy"] = accuracy(game, X, T0, PARAMETERS)
         a = result["accuracy"]
         print(f"accuracy on {a['gradient_ok']} of {a['n']} states (gradient_ok): "
-              f"{100 * a['fraction_all_inputs_within_rtol']:.1f}% within {RTOL} on all inputs")  # fmt: skip
+              f"{100 * a['fraction_all_inputs_within_rtol']:.1f}% within {RTOL} "
+              "on all inputs")  # fmt: skip
         for k, v in a["fraction_within_rtol"].items():
             print(f"  {k:18s} {100 * v:6.1f}%   worst {a['worst_relative_error'][k]:.1e}")
         for k, v in a["envelope_gap"].items():
@@ -334,7 +340,8 @@ def main(argv=None) -> None:
         result["three_players"] = accuracy(game, X, T0, params)
         a = result["three_players"]
         print(f"three players, {a['gradient_ok']} of {a['n']} states: "
-              f"{100 * a['fraction_all_inputs_within_rtol']:.1f}% within {RTOL} on all inputs")  # fmt: skip
+              f"{100 * a['fraction_all_inputs_within_rtol']:.1f}% within {RTOL} "
+              "on all inputs")  # fmt: skip
     result["machine"] = _machine()
     result["source"] = _source()
     result["finished"] = datetime.datetime.now(datetime.timezone.utc).isoformat()

@@ -36,7 +36,6 @@ from pathlib import Path
 import numpy as np
 
 import nash_jax  # first: it sets XLA flags before JAX starts its backend
-from nash_jax._inverse import fit_game
 
 import optax  # noqa: E402
 
@@ -87,9 +86,9 @@ def _optimizer(steps):
 def run(x0, times, observations, steps):
     start = nash_jax.intersection(theta=START_THETA)
     t = time.perf_counter()
-    a = fit_game(start, times, observations, ("theta",), fit_initial_states=False,
+    a = nash_jax.fit_game(start, times, observations, ("theta",), fit_initial_states=False,
                  optimizer=_optimizer(steps), steps=steps, resolve_every=20)  # fmt: skip
-    b = fit_game(a.game, times, observations, ("theta",), x0_scale=0.3,
+    b = nash_jax.fit_game(a.game, times, observations, ("theta",), x0_scale=0.3,
                  optimizer=_optimizer(steps), steps=steps, resolve_every=20)  # fmt: skip
     seconds = time.perf_counter() - t
     rel = lambda th: (np.asarray(th) - TRUE_THETA) / TRUE_THETA  # noqa: E731
@@ -135,7 +134,8 @@ def main(argv=None):
                   f"(b) {np.round(r['theta_b'], 3)}  loss {r['loss_b']:.4f} "
                   f"(floor {4 * sigma**2:.4f})  x0 rms {r['x0_rms_error_observed']:.3f} -> "
                   f"{r['x0_rms_error_fitted']:.3f}  worst interaction "
-                  f"{max(r['per_interaction_loss']):.3f}  {r['seconds']:.0f} s", flush=True)  # fmt: skip
+                  f"{max(r['per_interaction_loss']):.3f}  {r['seconds']:.0f} s",
+                  flush=True)  # fmt: skip
     summary = []
     print("\nnoise  |err theta_1| (a)  (b)   |err theta_2| (a)  (b)   [mean over seeds]")
     for sigma in args.noise:

@@ -201,7 +201,8 @@ def _newton(shooting, y0, x0, t0, *, tol, max_iterations, max_step, backtracking
         y_next = jax.tree.map(lambda a, b: a + scale * b, y, dy)
         return _NewtonCarry(y, lin, residual, y_next, c.evaluations + 1, done)
 
-    init = _NewtonCarry(y0, zeros_lin, jnp.asarray(jnp.inf, x0.dtype), y0, jnp.array(0), jnp.array(False))
+    inf = jnp.asarray(jnp.inf, x0.dtype)
+    init = _NewtonCarry(y0, zeros_lin, inf, y0, jnp.array(0), jnp.array(False))
     out = jax.lax.while_loop(lambda c: ~c.done, body, init)
     converged = out.residual < tol
     y = jax.tree.map(lambda a, b: jnp.where(converged, a, b), out.y_next, out.y)
@@ -329,10 +330,16 @@ def _outputs(shooting: MultipleShooting, y: ShootingUnknowns, x0, t0):
 def _check(game: AbstractGame, x0, t0, warm_start, options, tol, max_iterations):
     n, P = game.state_dim, game.n_players
     if not isinstance(options, SolverOptions):
-        raise ValueError(f"`options` must be a nash_jax.SolverOptions, got {type(options).__name__}")
+        raise ValueError(
+            f"`options` must be a nash_jax.SolverOptions, got {type(options).__name__}"
+        )
     if not (isinstance(tol, float) and tol > 0):
         raise ValueError(f"`tol` must be a float > 0, got {tol!r}")
-    if isinstance(max_iterations, bool) or not isinstance(max_iterations, int) or max_iterations < 1:
+    if (
+        isinstance(max_iterations, bool)
+        or not isinstance(max_iterations, int)
+        or max_iterations < 1
+    ):
         raise ValueError(f"`max_iterations` must be an integer >= 1, got {max_iterations!r}")
     if jnp.shape(x0) != (n,):
         raise ValueError(f"`x0` must have shape ({n},), got {jnp.shape(x0)}")

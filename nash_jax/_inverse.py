@@ -151,7 +151,9 @@ def _check(game, times, observations, t0, x0, fit_initial_states, weights, steps
     if resolve_every is not None and (
         isinstance(resolve_every, bool) or not isinstance(resolve_every, int) or resolve_every < 1
     ):
-        raise ValueError(f"fit_game: `resolve_every` must be None or an integer >= 1, got {resolve_every!r}")
+        raise ValueError(
+            f"fit_game: `resolve_every` must be None or an integer >= 1, got {resolve_every!r}"
+        )
     return times, obs, t0, x0, weights
 
 
@@ -227,7 +229,9 @@ def fit_game(
         game, times, observations, t0, x0, fit_initial_states, weights, steps, resolve_every
     )
     if selection not in ("best_fit", "lowest_cost"):
-        raise ValueError(f"fit_game: `selection` must be 'best_fit' or 'lowest_cost', got {selection!r}")
+        raise ValueError(
+            f"fit_game: `selection` must be 'best_fit' or 'lowest_cost', got {selection!r}"
+        )
     if not (isinstance(x0_scale, (int, float)) and x0_scale > 0):
         raise ValueError(f"fit_game: `x0_scale` must be > 0, got {x0_scale!r}")
     game = jax.tree.map(

@@ -26,7 +26,7 @@ import pytest
 
 import nash_jax
 from nash_jax import _inverse
-from nash_jax._differentiable import differentiable_equilibrium, value_gradients
+from nash_jax import differentiable_equilibrium, value_gradients
 
 # (d1, v1, d2, v2): a gentle interaction (player 1 yields a little), player 2 brakes hard
 # (its control sits at the lower bound for ~80 grid points), player 1 brakes at the lower
@@ -226,7 +226,9 @@ def test_reverse_mode_gradient_matches_central_differences(mismatch, central, ga
 def test_parameters_that_act_have_nonzero_derivatives(vg) -> None:
     """The checks above are not vacuous: both thetas, both lower bounds and the upper bound
     of player 2 move some value by more than 1e-3 per unit."""
-    for name, entry in [("theta", 0), ("theta", 1), ("control_lower", 0), ("control_lower", 1), ("control_upper", 1)]:
+    acting = [("theta", 0), ("theta", 1), ("control_lower", 0), ("control_lower", 1),
+              ("control_upper", 1)]  # fmt: skip
+    for name, entry in acting:
         assert np.abs(_entry(getattr(vg.game, name), entry)).max() > 1e-3, (name, entry)
 
 

@@ -11,7 +11,6 @@ import optax
 import pytest
 
 import nash_jax
-from nash_jax._inverse import fit_game  # public as nash_jax.fit_game once exported
 
 STATES = np.array(
     [
@@ -43,7 +42,7 @@ def _optimizer():
 def fit(data):
     times, obs = data
     start = nash_jax.intersection(theta=(2.0, 4.0))
-    return fit_game(
+    return nash_jax.fit_game(
         start, times, obs, ("theta",), t0=T0, fit_initial_states=False,
         optimizer=_optimizer(), steps=STEPS, resolve_every=20, batch_size=BATCH,
     )  # fmt: skip
@@ -78,7 +77,7 @@ def test_initial_states_alone_are_fitted(data) -> None:
     Adam steps."""
     times, obs = data
     shifted = STATES + np.array([0.3, 0.0, 0.3, 0.0])
-    fit = fit_game(
+    fit = nash_jax.fit_game(
         nash_jax.intersection(theta=TRUE_THETA), times, obs, (), t0=T0, x0=shifted,
         x0_scale=1.0, optimizer=optax.adam(0.05), steps=30, resolve_every=None,
         batch_size=BATCH,
@@ -96,18 +95,18 @@ def test_bad_arguments_raise(data) -> None:
     times, obs = data
     game = nash_jax.intersection()
     with pytest.raises(ValueError, match="`free`.*'speed'"):
-        fit_game(game, times, obs, ("speed",), t0=T0)
+        nash_jax.fit_game(game, times, obs, ("speed",), t0=T0)
     with pytest.raises(ValueError, match="nothing to fit"):
-        fit_game(game, times, obs, (), t0=T0, fit_initial_states=False)
+        nash_jax.fit_game(game, times, obs, (), t0=T0, fit_initial_states=False)
     with pytest.raises(ValueError, match="log_parameters"):
-        fit_game(game, times, obs, ("control_lower",), t0=T0)
+        nash_jax.fit_game(game, times, obs, ("control_lower",), t0=T0)
     with pytest.raises(ValueError, match="`observations`"):
-        fit_game(game, times, obs[..., :3], ("theta",), t0=T0)
+        nash_jax.fit_game(game, times, obs[..., :3], ("theta",), t0=T0)
     with pytest.raises(ValueError, match="`times`"):
-        fit_game(game, times[:, :5], obs, ("theta",), t0=T0)
+        nash_jax.fit_game(game, times[:, :5], obs, ("theta",), t0=T0)
     with pytest.raises(ValueError, match="`times`"):
-        fit_game(game, times + 1.0, obs, ("theta",), t0=T0)
+        nash_jax.fit_game(game, times + 1.0, obs, ("theta",), t0=T0)
     with pytest.raises(ValueError, match="`t0`"):
-        fit_game(game, times, obs, ("theta",), t0=jnp.full(4, 3.0))
+        nash_jax.fit_game(game, times, obs, ("theta",), t0=jnp.full(4, 3.0))
     with pytest.raises(ValueError, match="`x0_scale`"):
-        fit_game(game, times, obs, ("theta",), t0=T0, x0_scale=0.0)
+        nash_jax.fit_game(game, times, obs, ("theta",), t0=T0, x0_scale=0.0)
