@@ -35,7 +35,8 @@ import jax
 import numpy as np
 
 from ._solve import SolverOptions
-from .data._dataset import _atomic_write, load_dataset
+from ._io import atomic_write as _atomic_write
+from .data._dataset import load_dataset
 from .data._structure import trajectory_structure
 from .learn import _active
 from .learn._checkpoint import load_models, save_models

@@ -9,6 +9,7 @@ then replaces the target (`os.replace`), so a crash never leaves a half-written 
 
 import dataclasses
 import datetime
+import io
 import json
 import os
 import tempfile
@@ -66,6 +67,24 @@ def options_metadata(options: Any) -> dict[str, Any]:
     return {f.name: _jsonable(getattr(options, f.name)) for f in dataclasses.fields(options)}
 
 
+def atomic_write(path: Path, data: bytes) -> None:
+    """`data` to `path` via a temporary file in the same directory, fsync and `os.replace`
+    (a reader sees the old file or the new one, never a partial one)."""
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes it 0600; give it a normal file's mode
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
 def save_equilibria(
     path: str | os.PathLike,
     eq: Equilibria,
@@ -108,19 +127,9 @@ def save_equilibria(
         **_jsonable(extra or {}),
     }
     arrays["metadata"] = np.asarray(json.dumps(metadata))
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, **arrays)
-            f.flush()
-            os.fsync(f.fileno())
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes it 0600; give it a normal file's mode
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    atomic_write(path, buf.getvalue())
     return path
 
 

@@ -11,7 +11,7 @@ import numpy as np
 from matplotlib.figure import Figure
 from scipy import stats
 
-from .data._dataset import _atomic_write
+from ._io import atomic_write as _atomic_write
 from .data._grid import collisions
 
 _COLORS = {"value": "tab:blue", "static": "tab:green", "active": "tab:orange"}

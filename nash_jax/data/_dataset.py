@@ -29,7 +29,6 @@ import json
 import math
 import os
 import re
-import tempfile
 import time
 import zipfile
 from collections.abc import Callable, Sequence
@@ -41,7 +40,7 @@ import numpy as np
 
 from .._equilibria import Equilibria
 from .._game import AbstractGame
-from .._io import game_metadata, options_metadata
+from .._io import atomic_write as _atomic_write, game_metadata, options_metadata
 from .._sampling import latin_hypercube
 from .._solve import SolverOptions, solve
 from ._grid import _samples, collisions, cost_to_go, default_times
@@ -163,23 +162,6 @@ def _sha256(path: Path) -> str:
         for block in iter(lambda: f.read(1 << 20), b""):
             h.update(block)
     return h.hexdigest()
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    """`data` to `path` via a temporary file in the same directory and `os.replace`."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def _npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:

@@ -12,7 +12,6 @@ import hashlib
 import io
 import json
 import os
-import tempfile
 from pathlib import Path
 
 import equinox as eqx
@@ -20,6 +19,7 @@ import jax
 import numpy as np
 
 from .._game import AbstractGame
+from .._io import atomic_write
 from ._models import AbstractPolicyModel, CostateNetwork, ValueNetwork, make_models, model_class, model_count, unstack_models
 
 FORMAT = "nash_jax.policy_models/1"
@@ -78,16 +78,7 @@ def save_models(path: str | os.PathLike, models: AbstractPolicyModel, *, metadat
         "metadata": _plain(metadata or {}),
     }
     data = json.dumps(_plain(header)).encode() + b"\n" + payload
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    atomic_write(Path(path), data)
 
 
 def read_header(path: str | os.PathLike) -> tuple[dict, bytes]:

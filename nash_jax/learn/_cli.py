@@ -11,13 +11,13 @@ curves). `evaluate` writes `evaluation.json` and `evaluation.png` (the paper's F
 import argparse
 import hashlib
 import json
-import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
+
+from .._io import atomic_write as _atomic_write
 
 MODEL_FILE = "models.eqx"
 TRAIN_FILE = "train.json"
@@ -102,18 +102,6 @@ def _usage(message: str):
     from ..cli import _UsageError
 
     return _UsageError(message)
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def _write_json(path: Path, obj) -> None:
