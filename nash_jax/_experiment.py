@@ -238,7 +238,6 @@ def _active_chain(out: Path, ctx: _Context, config: ExperimentConfig, log) -> No
     if not todo:
         return
     initial_sets = ctx.static_sets(n0)
-    capacity = sizes[-1] * ctx.samples_per_solution
     loaded = _load_active(out, config.runs)
     if loaded is None:
         models, _ = load_models(out / "models" / f"static-{n0:04d}.eqx")
@@ -249,6 +248,9 @@ def _active_chain(out: Path, ctx: _Context, config: ExperimentConfig, log) -> No
         log(f"active: resuming after iteration {state.iteration} ({state.solutions.min()}-{state.solutions.max()} solutions per run)")
     seconds = 0.0
     for target in sizes[1:]:
+        # padded to this size's samples only (not the largest's): the retrainings on the
+        # way to a smaller size cost less; one compiled training program per size
+        capacity = target * ctx.samples_per_solution
         history = None
         while state.solutions.min() < target:
             t = time.perf_counter()

@@ -196,6 +196,43 @@ def test_costate_network_rebuilds_its_costate_from_the_structure(game) -> None:
     np.testing.assert_allclose(big.controls(x, 0.0, game), [10.0, -5.0])
 
 
+def test_costate_losses_match_a_numpy_reference(game, split) -> None:
+    """The co-state network's training loss and validation error, recomputed sample by
+    sample in NumPy from the rebuilt trajectories (reconstruct_costate), on a set with a
+    late-starting trajectory (times before its t0 left out) and padding."""
+    train = learn.training_set(split, game, TIMES, capacity=12 * 31 + 7)
+    val = learn.training_set(split, game, TIMES, trajectories=True)
+    y = np.array([[4.0, 0.2, 1.5, 30.0], [-2.0, 3.0, 3.0, 0.0]])
+    m = _constant_costate_model(game, y)
+    T = float(game.horizon)
+
+    def reference(data, truth_of, scale):
+        w = np.asarray(data.weight)
+        per = []
+        for s in range(len(w)):
+            t = float(data.t[s])
+            y_hat = y.copy()
+            y_hat[:, 1] = np.clip(y[:, 1], t, T)
+            y_hat[:, 2] = np.clip(y[:, 2], y_hat[:, 1], T)
+            lam_hat = reconstruct_costate(y_hat, TIMES, game)[1]  # (K, P)
+            keep = TIMES >= t - 1e-4
+            per.append(np.mean(((lam_hat - truth_of(s)) / scale)[keep] ** 2))
+        return float(np.sum(w * np.asarray(per)) / np.sum(w))
+
+    scale = m.costate_scale
+    structure_mse = np.sum(np.asarray(train.weight)[:, None] * (np.asarray(
+        m.structure_norm.normalise(train.structure.reshape(-1, 8))) - np.asarray(
+        jax.vmap(m.normalised_structure)(train.x, train.t))) ** 2) / (8 * float(np.sum(train.weight)))  # fmt: skip
+    rebuilt = lambda s: reconstruct_costate(np.asarray(train.structure[s]), TIMES, game)[1]  # noqa: E731
+    expected = structure_mse + 2.0 * reference(train, rebuilt, scale)
+    np.testing.assert_allclose(float(m.training_loss(train, 2.0)), expected, rtol=1e-5)
+    targets = m.loss_targets(train)
+    np.testing.assert_allclose(float(m.training_loss(train, 2.0, targets)), expected, rtol=1e-5)
+    np.testing.assert_allclose(float(m.training_loss(train, 0.0)), structure_mse, rtol=1e-5)
+    bvp = lambda s: np.asarray(val.trajectory[s])  # noqa: E731
+    np.testing.assert_allclose(float(m.validation_error(val)), reference(val, bvp, 1.0), rtol=1e-5)
+
+
 def test_make_models_under_vmap_equals_one_by_one(game, train_set) -> None:
     keys = jax.random.split(jax.random.key(9), 3)
     sets = learn.stack_sets([train_set] * 3)

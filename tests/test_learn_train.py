@@ -103,7 +103,7 @@ class _Scalar(learn.AbstractPolicyModel):
     def costate(self, x, t):
         return jnp.zeros((2, 4))
 
-    def training_loss(self, data, trajectory_weight):
+    def training_loss(self, data, trajectory_weight, targets=None):
         return -self.p + 0.0 * jnp.sum(data.weight)
 
     def validation_error(self, data):

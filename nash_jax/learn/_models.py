@@ -152,9 +152,16 @@ class AbstractPolicyModel(eqx.Module):
         hi = jnp.asarray(game.control_upper, DTYPE)
         return jnp.clip(0.5 * lam_v, lo, hi)
 
+    def loss_targets(self, data: TrainingSet):
+        """Constants of `training_loss` on `data` that do not depend on the trained arrays
+        (a pytree, or `None`). The training loop computes them once per compiled chunk,
+        outside its epoch loop, and passes them back as `targets`."""
+        return None
+
     @abc.abstractmethod
-    def training_loss(self, data: TrainingSet, trajectory_weight: float) -> Float[Array, ""]:
-        """The full-batch training loss on the weighted samples of `data`."""
+    def training_loss(self, data: TrainingSet, trajectory_weight: float, targets=None) -> Float[Array, ""]:
+        """The full-batch training loss on the weighted samples of `data` (`targets`:
+        `loss_targets(data)`, computed here when `None`)."""
 
     @abc.abstractmethod
     def validation_error(self, data: TrainingSet) -> Float[Array, ""]:
@@ -256,9 +263,10 @@ class ValueNetwork(AbstractPolicyModel):
         hi = jnp.asarray(game.control_upper, DTYPE)
         return jnp.clip(0.5 * lam_v, lo, hi)
 
-    def training_loss(self, data, trajectory_weight=0.0):
-        """Mean squared error of the normalised values (`trajectory_weight` unused)."""
-        del trajectory_weight
+    def training_loss(self, data, trajectory_weight=0.0, targets=None):
+        """Mean squared error of the normalised values (`trajectory_weight`, `targets`
+        unused)."""
+        del trajectory_weight, targets
         return self.validation_error(data)
 
     def validation_error(self, data):
@@ -363,28 +371,41 @@ class CostateNetwork(AbstractPolicyModel):
         out = jnp.zeros((P, n), DTYPE)
         return out.at[np.arange(P), d].set(lam_d).at[np.arange(P), v].set(lam_v)
 
-    def _lambda_v_on(self, y, t, times):
-        """`lambda_v` of structure `y (P, 4)` on `times (K,)`, `(K, P)`."""
-        return jax.vmap(lambda s: structured_costate(y, s, self.alpha, self.horizon)[1])(times)
+    def _lambda_v_on(self, y, times):
+        """`lambda_i[v_i]` of one structure `y (P, 4)` on `times (K,)`, `(P, K)`."""
+        return structured_costate(y[:, :, None], times, self.alpha, self.horizon)[1]
 
-    def training_loss(self, data, trajectory_weight=1.0):
+    def _trajectory_error(self, data, truth, scale):
+        """Per sample, the mean over players and grid times `>= t` of the squared error,
+        in units of `scale`, of the predicted `lambda_i[v_i]` against `truth (S, P, K)`:
+        `(S,)`. (Times on the minor axis: with `P = 2` there, XLA's CPU loops vectorise
+        poorly and a co-state training epoch took ~30 % longer.)"""
+        P = len(self.player_states)
+        mask = (data.times[None, :] >= data.t[:, None] - 1e-4).astype(DTYPE)  # (S, K)
+
+        def pred(x, t):
+            return self._lambda_v_on(self._clipped(self.structure(x, t), t), data.times)
+
+        diff = (jax.vmap(pred)(data.x, data.t) - truth) / scale  # (S, P, K)
+        return jnp.sum(mask[:, None, :] * diff**2, axis=(1, 2)) / jnp.maximum(P * jnp.sum(mask, 1), 1.0)
+
+    def loss_targets(self, data):
+        """The `lambda_i[v_i]` trajectories `(S, P, K)` rebuilt from the samples' true
+        structure (the trajectory term's target)."""
+        return jax.vmap(lambda y: self._lambda_v_on(y, data.times))(data.structure)
+
+    def training_loss(self, data, trajectory_weight=1.0, targets=None):
         """Mean squared error of the normalised structure (over the `4P` entries) plus
         `trajectory_weight` times the mean squared error of the rebuilt `lambda_i[v_i]` on
-        the grid times `>= t`, in units of `costate_scale` (the target is rebuilt from the
-        sample's true structure)."""
+        the grid times `>= t`, in units of `costate_scale` (the target, `targets`, is
+        rebuilt from the sample's true structure: `loss_targets`)."""
         P = len(self.player_states)
         pred = jax.vmap(self.normalised_structure)(data.x, data.t)
         target = self.structure_norm.normalise(data.structure.reshape(-1, 4 * P))
         loss = _weighted_mean(jnp.mean((pred - target) ** 2, axis=-1), data.weight)
         if trajectory_weight:
-            mask = (data.times[None, :] >= data.t[:, None] - 1e-4).astype(DTYPE)  # (S, K)
-
-            def one(x, t, y_true):
-                y_hat = self._clipped(self.structure(x, t), t)
-                return self._lambda_v_on(y_hat, t, data.times) - self._lambda_v_on(y_true, t, data.times)
-
-            diff = jax.vmap(one)(data.x, data.t, data.structure) / self.costate_scale  # (S, K, P)
-            per = jnp.sum(mask[..., None] * diff**2, axis=(1, 2)) / jnp.maximum(P * jnp.sum(mask, 1), 1.0)
+            truth = self.loss_targets(data) if targets is None else targets
+            per = self._trajectory_error(data, truth, self.costate_scale)
             loss = loss + trajectory_weight * _weighted_mean(per, data.weight)
         return loss
 
@@ -392,19 +413,11 @@ class CostateNetwork(AbstractPolicyModel):
         """Mean squared error (co-state units) of the predicted `lambda_i[v_i]` trajectory
         against the BVP's on the grid times `>= t` (`data.trajectory`; where a set has none,
         against the trajectory rebuilt from the true structure)."""
-        P = len(self.player_states)
-        mask = (data.times[None, :] >= data.t[:, None] - 1e-4).astype(DTYPE)
-
-        def pred(x, t):
-            return self.costate_trajectory(x, t, data.times)[1]
-
-        lam_hat = jax.vmap(pred)(data.x, data.t)  # (S, K, P)
         if data.trajectory is not None:
-            truth = data.trajectory
+            truth = jnp.swapaxes(data.trajectory, 1, 2)  # (S, K, P) -> (S, P, K)
         else:
-            truth = jax.vmap(lambda y, t: self._lambda_v_on(y, t, data.times))(data.structure, data.t)
-        per = jnp.sum(mask[..., None] * (lam_hat - truth) ** 2, axis=(1, 2)) / jnp.maximum(P * jnp.sum(mask, 1), 1.0)
-        return _weighted_mean(per, data.weight)
+            truth = self.loss_targets(data)
+        return _weighted_mean(self._trajectory_error(data, truth, 1.0), data.weight)
 
 
 _KINDS: dict[str, type] = {ValueNetwork.kind: ValueNetwork, CostateNetwork.kind: CostateNetwork}

@@ -95,7 +95,7 @@ class _State(eqx.Module):
 
 def training_loss(model: AbstractPolicyModel, train_set: TrainingSet, options: TrainOptions = TrainOptions()) -> Float[Array, ""]:
     """The full-batch training loss of one model (`model.training_loss`)."""
-    return model.training_loss(train_set, options.trajectory_weight)
+    return model.training_loss(train_set, options.trajectory_weight, model.loss_targets(train_set))
 
 
 def validation_error(model: AbstractPolicyModel, validation_set: TrainingSet) -> Float[Array, ""]:
@@ -130,8 +130,10 @@ def _init_one(model, validation_set, options):
 def _chunk_one(state, frozen, train_set, validation_set, options):
     optimizer = _optimizer(options)
 
+    targets = eqx.combine(state.params, frozen).loss_targets(train_set)  # once, outside the epoch loop
+
     def loss_fn(params):
-        return eqx.combine(params, frozen).training_loss(train_set, options.trajectory_weight)
+        return eqx.combine(params, frozen).training_loss(train_set, options.trajectory_weight, targets)
 
     def epoch(s, _):
         loss, grads = eqx.filter_value_and_grad(loss_fn)(s.params)
