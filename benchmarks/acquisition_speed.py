@@ -18,7 +18,6 @@ states), the basis of `DEFAULT_STEPS`.
 import argparse
 import json
 import platform
-import time
 from pathlib import Path
 
 import jax
@@ -29,17 +28,7 @@ from nash_jax import data
 from nash_jax.learn._acquisition import acquisition_scores, acquisition_scores_many
 from nash_jax.learn._models import make_model, stack_models
 
-
-def _time(fn, repeats):
-    t = time.perf_counter()
-    jax.block_until_ready(fn())
-    first = time.perf_counter() - t
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        jax.block_until_ready(fn())
-        times.append(time.perf_counter() - t)
-    return first, float(np.median(times)), float(np.min(times))
+from _timing import timed as _time  # noqa: E402  (benchmarks/_timing.py)
 
 
 def main() -> None:

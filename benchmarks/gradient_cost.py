@@ -41,7 +41,6 @@ import platform
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 from typing import Any
 
@@ -54,6 +53,7 @@ from nash_jax._differentiable import _GridSolution
 import equinox as eqx  # noqa: E402
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
+from _timing import timed  # noqa: E402  (benchmarks/_timing.py)
 
 RTOL = 1e-4
 FLOOR = 1e-5
@@ -91,15 +91,8 @@ def _args(argv):
 
 
 def _median_time(fn, repeats):
-    t = time.perf_counter()
-    jax.block_until_ready(fn())
-    first = time.perf_counter() - t
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        jax.block_until_ready(fn())
-        times.append(time.perf_counter() - t)
-    return float(np.median(times)), first
+    first, median, _ = timed(fn, repeats)
+    return median, first
 
 
 @eqx.filter_jit

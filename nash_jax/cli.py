@@ -50,14 +50,29 @@ def _grid_points(text: str) -> int:
     return value
 
 
-def _finite_float(text: str) -> float:
+def _number(text: str, *, minimum: float | None = None, strict: bool = False) -> float:
+    """A finite float from `text`, `>= minimum` (`> minimum` when `strict`)."""
     try:
         value = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
     if not np.isfinite(value):
         raise argparse.ArgumentTypeError(f"must be finite, got {text!r}")
+    if minimum is not None and (value <= minimum if strict else value < minimum):
+        raise argparse.ArgumentTypeError(f"must be a finite number {'>' if strict else '>='} {minimum:g}, got {text!r}")
     return value
+
+
+def _finite_float(text: str) -> float:
+    return _number(text)
+
+
+def _positive_float(text: str) -> float:
+    return _number(text, minimum=0.0, strict=True)
+
+
+def _nonnegative_float(text: str) -> float:
+    return _number(text, minimum=0.0)
 
 
 def _parser() -> argparse.ArgumentParser:

@@ -112,6 +112,24 @@ def test_bad_arguments_exit_2(argv, tmp_path, monkeypatch, capsys):
     assert not list(tmp_path.iterdir())  # nothing was written
 
 
+@pytest.mark.parametrize(
+    ("flag", "value", "message"),
+    [
+        ("--learning-rate", "0", "must be a finite number > 0"),
+        ("--learning-rate", "inf", "must be finite"),
+        ("--trajectory-weight", "-1", "must be a finite number >= 0"),
+        ("--trajectory-weight", "x", "expected a number"),
+    ],
+)
+def test_number_arguments_name_the_accepted_range(flag, value, message, tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    argv = ["train", "--data", "d", "--model", "costate", "--n-train", "5", "--out", "o", flag, value]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert flag in err and message in err
+    assert not list(tmp_path.iterdir())
+
+
 def test_plot_rejects_foreign_npz(tmp_path, capsys):
     path = tmp_path / "other.npz"
     np.savez(path, a=np.zeros(3))

@@ -26,34 +26,10 @@ EVALUATION_FILE = "evaluation.json"
 FIGURE_FILE = "evaluation.png"
 
 
-def _positive_int(text):
-    from ..cli import _positive_int as parse
-
-    return parse(text)
-
-
-def _positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not (np.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text!r}")
-    return value
-
-
-def _nonnegative_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not (np.isfinite(value) and value >= 0):
-        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text!r}")
-    return value
-
-
 def register(sub) -> None:
     """Add `train` and `evaluate` to the `nash-jax` parser's `sub` (subparsers)."""
+    from ..cli import _nonnegative_float, _positive_float, _positive_int
+
     t = sub.add_parser(
         "train",
         help="train value or co-state networks on a dataset (R runs in one vmapped program)",
