@@ -379,7 +379,7 @@ class CostateNetwork(AbstractPolicyModel):
         """Per sample, the mean over players and grid times `>= t` of the squared error,
         in units of `scale`, of the predicted `lambda_i[v_i]` against `truth (S, P, K)`:
         `(S,)`. (Times on the minor axis: with `P = 2` there, XLA's CPU loops vectorise
-        poorly and a co-state training epoch took ~30 % longer.)"""
+        poorly; docs/LEARNING.md, "Compiled loop".)"""
         P = len(self.player_states)
         mask = (data.times[None, :] >= data.t[:, None] - 1e-4).astype(DTYPE)  # (S, K)
 
