@@ -32,7 +32,6 @@ import os
 import platform
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -40,6 +39,7 @@ from typing import Any
 import numpy as np
 
 import nash_jax  # first: it sets XLA flags before JAX starts its backend
+from nash_jax._io import atomic_write
 from nash_jax import _scipy_reference as ref
 
 import jax  # noqa: E402  (after nash_jax on purpose)
@@ -266,16 +266,7 @@ def _plain(value: Any) -> Any:
 
 def _write_json(path: Path, obj: dict[str, Any]) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(_plain(obj), f, indent=1, allow_nan=False)
-            f.write("\n")
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_write(path, (json.dumps(_plain(obj), indent=1, allow_nan=False) + "\n").encode())
 
 
 def _fmt_cmp(c: dict[str, int], a: str, b: str) -> list[str]:

@@ -40,13 +40,13 @@ import os
 import platform
 import subprocess
 import sys
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 import nash_jax  # first: it sets XLA flags before JAX starts its backend
+from nash_jax._io import atomic_write
 from nash_jax import differentiable_equilibria, value_gradients
 from nash_jax._differentiable import _GridSolution
 
@@ -290,16 +290,7 @@ def _source():
 
 def _write_json(path: Path, obj) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(obj, f, indent=1, allow_nan=False)
-            f.write("\n")
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_write(path, (json.dumps(obj, indent=1, allow_nan=False) + "\n").encode())
 
 
 def main(argv=None) -> None:

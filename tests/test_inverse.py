@@ -11,16 +11,8 @@ import optax
 import pytest
 
 import nash_jax
+from test_gradients import STATES, T0  # the same four states
 
-STATES = np.array(
-    [
-        (16.4, 18.6, 16.9, 22.4),
-        (19.1, 22.6, 17.8, 18.5),
-        (16.7, 19.7, 15.4, 18.3),
-        (19.2, 23.2, 16.5, 19.3),
-    ]
-)
-T0 = np.array([0.0, 0.0, 0.0, 0.5])
 TRUE_THETA = np.array([1.0, 5.0])
 BATCH = 4
 STEPS = 60
