@@ -100,6 +100,12 @@ class ExperimentConfig:
         return TrainOptions(max_epochs=self.max_epochs, patience=self.patience)
 
     @property
+    def active_train_options(self) -> TrainOptions:
+        """The retrainings' options: `train_options`, shrinking the batch as runs stop (each
+        target size's retrainings share their shapes, so each batch size compiles once)."""
+        return dataclasses.replace(self.train_options, shrink_batch=True)
+
+    @property
     def active_options(self) -> _active.ActiveOptions:
         return _active.ActiveOptions(self.candidates, self.picks, self.spare)
 
@@ -257,7 +263,7 @@ def _active_chain(out: Path, ctx: _Context, config: ExperimentConfig, log) -> No
             models, state, history = _active.active_iteration(
                 models, state, initial_sets, ctx.validation, ctx.game, ctx.pool_x0, ctx.times, target,
                 seed=config.seed, capacity=capacity, options=config.active_options,
-                train_options=config.train_options, log=log,
+                train_options=config.active_train_options, log=log,
             )  # fmt: skip
             _save_active(out, models, state)
             seconds += time.perf_counter() - t

@@ -147,6 +147,30 @@ def test_finished_runs_freeze_while_others_go_on(game, split, validation) -> Non
     np.testing.assert_array_equal(h.best_epoch, [19, 100])
 
 
+@pytest.mark.parametrize("shrink", [True, False])
+def test_stopped_runs_leave_the_batch(game, split, validation, monkeypatch, shrink) -> None:
+    # five runs; the three zigzag ones stop at epoch 20, then (shrink_batch) only the two valley ones train
+    from nash_jax.learn import _train
+
+    batches = []
+    chunk = _train._chunk_many
+    monkeypatch.setattr(_train, "_chunk_many", lambda state, *a: batches.append(state.done.shape[0]) or chunk(state, *a))
+    s = learn.training_set(split, game, TIMES, indices=[0])
+    curves = ["valley", "zigzag", "valley", "zigzag", "zigzag"]
+    seen = []
+    out, h = learn.train_many(learn.stack_models([_scalar(c) for c in curves]), learn.stack_sets([s] * 5), validation,
+                              learn.TrainOptions(max_epochs=1000, patience=10, chunk_epochs=16, shrink_batch=shrink),
+                              progress=lambda *a: seen.append(a))  # fmt: skip
+    assert batches == [5, 5] + [2 if shrink else 5] * 5  # epochs 1-32 all five, 33-112 the two valley runs
+    assert all(a[4].shape == (5,) for a in seen) and list(seen[1][4]) == [False, True, False, True, True]
+    np.testing.assert_array_equal(h.epochs, [110, 20, 110, 20, 20])
+    np.testing.assert_array_equal(h.best_epoch, [100, 19, 100, 19, 19])
+    np.testing.assert_allclose(np.asarray(out.p), [1.0, 0.19, 1.0, 0.19, 0.19], atol=1e-3)
+    curve = np.asarray(h.validation)
+    assert np.all(np.isfinite(curve[[0, 2], :110])) and np.all(np.isnan(curve[[0, 2], 110:]))
+    assert np.all(np.isfinite(curve[[1, 3, 4], :20])) and np.all(np.isnan(curve[[1, 3, 4], 20:]))
+
+
 # ---------------------------------------------------------------------------------------
 # Real models
 # ---------------------------------------------------------------------------------------
@@ -180,6 +204,24 @@ def test_vmapped_runs_equal_sequential_runs_and_learn(game, split, validation) -
     assert np.all(np.asarray(h2.best_validation) <= np.asarray(h.best_validation) * (1 + 1e-6))
 
 
+@pytest.mark.parametrize("kind", ["costate", "value"])
+def test_runs_stopping_at_different_epochs_equal_sequential_runs(game, split, validation, kind) -> None:
+    # three runs stop in three different chunks, so the batch shrinks 3 -> 2 -> 1 on the way
+    rng = np.random.default_rng(0)
+    sets = [learn.pad_set(learn.training_set(split, game, TIMES, indices=np.sort(rng.choice(12, 8, replace=False))),
+                          8 * 31) for _ in range(3)]  # fmt: skip
+    models = learn.make_models(kind, game, learn.stack_sets(sets), jax.random.split(jax.random.key(4), 3))
+    opts = learn.TrainOptions(max_epochs=200, patience=15, chunk_epochs=5, shrink_batch=True)
+    out, h = learn.train_many(models, learn.stack_sets(sets), validation, opts)
+    assert len(set((np.asarray(h.epochs) - 1) // 5)) == 3 and bool(np.all(h.stopped_early))
+    for r, (m0, s) in enumerate(zip(learn.unstack_models(models), sets)):
+        m1, h1 = learn.train(m0, s, validation, opts)
+        assert int(h1.epochs) == int(h.epochs[r]) and int(h1.best_epoch) == int(h.best_epoch[r])
+        np.testing.assert_allclose(h1.validation, h.validation[r], rtol=1e-4)
+        for a, b in zip(_arrays(m1), _arrays(learn.unstack_models(out)[r])):
+            np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+
+
 def test_bad_training_input_raises(game, split, validation) -> None:
     s = learn.training_set(split, game, TIMES, indices=[0])
     m = learn.make_model("value", game, s, jax.random.key(0))
@@ -191,5 +233,7 @@ def test_bad_training_input_raises(game, split, validation) -> None:
         learn.TrainOptions(max_epochs=0)
     with pytest.raises(ValueError, match="learning_rate"):
         learn.TrainOptions(learning_rate=-1.0)
+    with pytest.raises(ValueError, match="shrink_batch"):
+        learn.TrainOptions(shrink_batch=1)
     with pytest.raises(ValueError, match="at least one sample"):
         learn.train(m, learn.pad_set(learn.training_set(split, game, TIMES, indices=[]), 31), validation)

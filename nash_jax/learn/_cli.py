@@ -51,8 +51,8 @@ def register(sub) -> None:
     t.add_argument("--learning-rate", type=_positive_float, default=0.01, help="Adam step (default 0.01)")
     t.add_argument("--trajectory-weight", type=_nonnegative_float, default=1.0,
                    help="co-state network: weight of the lambda_v trajectory loss term (default 1)")  # fmt: skip
-    t.add_argument("--chunk-epochs", type=_positive_int, default=100,
-                   help="epochs per compiled call, between progress reports (default 100)")  # fmt: skip
+    t.add_argument("--chunk-epochs", type=_positive_int, default=50,
+                   help="epochs per compiled call, between progress reports (default 50)")  # fmt: skip
     t.add_argument("--no-progress", action="store_true", help="no progress bar")
     t.set_defaults(handler=_train)
 

@@ -9,8 +9,14 @@ accumulated (not necessarily consecutive) or after `max_epochs`, and returns the
 parameters with the lowest validation error seen (the initial ones count, as epoch 0).
 
 The epochs run inside `lax.scan` in compiled chunks of `chunk_epochs`; between chunks
-Python only reports progress and checks whether every run has stopped. Runs train together
-under `vmap`: a stopped run's state is frozen (`jnp.where`) while the others go on.
+Python only reports progress and checks which runs have stopped. Runs train together
+under `vmap`: a stopped run's state is frozen (`jnp.where`) while the others go on. With
+`TrainOptions(shrink_batch=True)`, once the runs still going fit a smaller batch (a power of
+two: 16, 8, 4, 2, 1), the next chunks train only those (gathered along the run axis; the
+stopped runs' frozen states are left where they are), so the batch stops doing the stopped
+runs' arithmetic. Each batch size compiles once per shape of the training sets, which pays
+where the same shapes train again and again (active learning's retrainings) and can cost
+more than it saves in a single call (docs/LEARNING.md). The results are the same either way.
 """
 
 import dataclasses
@@ -38,13 +44,16 @@ class TrainOptions:
     - `chunk_epochs`: epochs per compiled call (progress is reported between chunks).
     - `trajectory_weight`: co-state network only: weight of the `lambda_v` trajectory term
       next to the normalised-structure error (see `CostateNetwork.training_loss`).
+    - `shrink_batch`: train only the runs still going once they fit a smaller power-of-two
+      batch (module docstring); the same results, less arithmetic, more compilations.
     """
 
     learning_rate: float = 0.01
     max_epochs: int = 20000
     patience: int = 500
-    chunk_epochs: int = 100
+    chunk_epochs: int = 50
     trajectory_weight: float = 1.0
+    shrink_batch: bool = False
 
     def __post_init__(self):
         if not (np.isfinite(self.learning_rate) and self.learning_rate > 0):
@@ -55,6 +64,8 @@ class TrainOptions:
                 raise ValueError(f"TrainOptions: `{name}` must be an integer >= 1, got {value!r}")
         if not (np.isfinite(self.trajectory_weight) and self.trajectory_weight >= 0):
             raise ValueError(f"TrainOptions: `trajectory_weight` must be >= 0, got {self.trajectory_weight!r}")
+        if not isinstance(self.shrink_batch, bool):
+            raise ValueError(f"TrainOptions: `shrink_batch` must be True or False, got {self.shrink_batch!r}")
 
 
 class TrainHistory(eqx.Module):
@@ -175,6 +186,22 @@ def _chunk_many(state, frozen, train_sets, validation_set, options):
     return eqx.filter_vmap(lambda s, f, d: _chunk_one(s, f, d, validation_set, options))(state, frozen, train_sets)
 
 
+def _batch_size(going: int, runs: int) -> int:
+    """The batch that trains `going` unstopped runs of `runs`: the smallest power of two
+    `>= going`, or all `runs` when that is not smaller."""
+    return min(runs, 1 << max(going - 1, 0).bit_length())
+
+
+@eqx.filter_jit
+def _take_rows(tree, rows):
+    return jax.tree.map(lambda a: a[rows] if eqx.is_array(a) else a, tree)
+
+
+@eqx.filter_jit
+def _put_rows(tree, sub, rows):
+    return jax.tree.map(lambda a, b: a.at[rows].set(b) if eqx.is_array(a) else a, tree, sub)
+
+
 def _check(models, train_sets, validation_set):
     R = model_count(models)
     if R is None:
@@ -219,8 +246,12 @@ def train_many(
     """
     _check(models, train_sets, validation_set)
     state, frozen = _init_many(models, validation_set, options)
+    R = int(state.done.shape[0])
+    batch = np.arange(R)  # the runs the compiled chunks train (all, or the ones still going)
+    working = (state, frozen, train_sets)
     while True:
-        state = _chunk_many(state, frozen, train_sets, validation_set, options)
+        sub = _chunk_many(*working, validation_set, options)
+        state = sub if batch.size == R else _put_rows(state, sub, batch)
         done = np.asarray(state.done)
         if progress is not None:
             epochs = np.asarray(state.epoch)
@@ -230,6 +261,12 @@ def train_many(
                      np.asarray(state.validation)[rows, last], np.asarray(state.rises), done)  # fmt: skip
         if done.all():
             break
+        size = _batch_size(int(np.count_nonzero(~done)), R) if options.shrink_batch else R
+        if size < batch.size:  # train only the runs still going (padded with stopped ones)
+            batch = np.concatenate([np.flatnonzero(~done), np.flatnonzero(done)])[:size]
+            working = _take_rows((state, frozen, train_sets), batch)
+        else:
+            working = (sub, *working[1:])
     trained = eqx.combine(state.best, frozen)
     history = TrainHistory(
         epochs=state.epoch,
