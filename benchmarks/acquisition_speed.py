@@ -17,7 +17,6 @@ states), the basis of `DEFAULT_STEPS`.
 
 import argparse
 import json
-import platform
 from pathlib import Path
 
 import jax
@@ -28,6 +27,7 @@ from nash_jax import data
 from nash_jax.learn._acquisition import acquisition_scores, acquisition_scores_many
 from nash_jax.learn._models import make_model, stack_models
 
+import _results  # noqa: E402  (benchmarks/_results.py)
 from _timing import timed as _time  # noqa: E402  (benchmarks/_timing.py)
 
 
@@ -51,7 +51,7 @@ def main() -> None:
     report = {
         "command": f"python benchmarks/acquisition_speed.py --candidates {args.candidates} --repeats {args.repeats} --runs {args.runs}"
         + (f" --model {args.model}" if args.model else ""),
-        "machine": f"{platform.machine()}, {jax.devices()[0].platform}, {jax.device_count()} device(s)",
+        "machine": _results.machine(),
         "candidates": args.candidates,
         "start_times": int(len(times)),
         "one_model": {"first_call_s": one[0], "median_s": one[1], "min_s": one[2]},
@@ -81,8 +81,7 @@ def main() -> None:
         }
         report["model"] = str(args.model)
     print(json.dumps(report, indent=1))
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(report, indent=1) + "\n")
+    _results.write_json(args.out, report)
 
 
 if __name__ == "__main__":

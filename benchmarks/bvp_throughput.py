@@ -26,11 +26,7 @@ information and the command line to a JSON file (atomically).
 import argparse
 import dataclasses
 import datetime
-import hashlib
-import json
 import os
-import platform
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -39,10 +35,10 @@ from typing import Any
 import numpy as np
 
 import nash_jax  # first: it sets XLA flags before JAX starts its backend
-from nash_jax._io import atomic_write
 from nash_jax import _scipy_reference as ref
 
 import jax  # noqa: E402  (after nash_jax on purpose)
+import _results  # noqa: E402  (benchmarks/_results.py)
 
 REL_TIE = 1e-3
 """Two values of `V_1 + V_2` within this relative distance are the same equilibrium."""
@@ -95,49 +91,6 @@ def _scipy_params(game) -> ref.IntersectionParams:
         alpha=float(game.alpha), vbar=float(game.vbar), T=float(game.horizon),
         u_min=float(lo[0]), u_max=float(hi[0]),
     )  # fmt: skip
-
-
-def _machine() -> dict[str, Any]:
-    import scipy
-
-    try:
-        usable = len(os.sched_getaffinity(0))
-    except AttributeError:
-        usable = os.cpu_count()
-    return {
-        "platform": platform.platform(),
-        "processor": platform.processor() or platform.machine(),
-        "python": sys.version.split()[0],
-        "cpu_count": os.cpu_count(),
-        "cpus_usable": usable,
-        "load_average_1_5_15": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
-        "jax": jax.__version__,
-        "jax_backend": jax.default_backend(),
-        "jax_devices": [str(d) for d in jax.devices()],
-        "numpy": np.__version__,
-        "scipy": scipy.__version__,
-        "nash_jax": nash_jax.__version__,
-    }
-
-
-def _source_fingerprint() -> dict[str, Any]:
-    """Which code was measured: git commit, whether the tree differs from it, and a hash
-    of the package's source files as they are now."""
-    root = Path(nash_jax.__file__).resolve().parent
-    digest = hashlib.sha256()
-    for f in sorted(root.rglob("*.py")):
-        digest.update(f.relative_to(root).as_posix().encode() + b"\0" + f.read_bytes())
-    out: dict[str, Any] = {"nash_jax_sources_sha256": digest.hexdigest()}
-    try:
-        git = ["git", "-C", str(root.parent)]
-        out["git_commit"] = subprocess.run(git + ["rev-parse", "HEAD"], capture_output=True,
-                                           text=True, check=True).stdout.strip()  # fmt: skip
-        status = subprocess.run(git + ["status", "--porcelain", "--", "nash_jax"],
-                                capture_output=True, text=True, check=True).stdout  # fmt: skip
-        out["nash_jax_uncommitted_changes"] = bool(status.strip())
-    except (OSError, subprocess.CalledProcessError):
-        pass
-    return out
 
 
 def _time_nash_jax(game, X, guesses, options, batch_size) -> dict[str, Any]:
@@ -264,11 +217,6 @@ def _plain(value: Any) -> Any:
     return value
 
 
-def _write_json(path: Path, obj: dict[str, Any]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write(path, (json.dumps(_plain(obj), indent=1, allow_nan=False) + "\n").encode())
-
-
 def _fmt_cmp(c: dict[str, int], a: str, b: str) -> list[str]:
     return [
         f"  {a} lower: {c['a_lower']}   {b} lower: {c['b_lower']}   tie (<=0.1%): {c['tie']}",
@@ -294,8 +242,8 @@ def main(argv: list[str] | None = None) -> int:
     X = nash_jax.latin_hypercube(game, args.n, seed=args.seed)
     sub = X[: args.scipy_n]
     params = _scipy_params(game)
-    machine = _machine()
-    source = _source_fingerprint()  # before solving: the code that is about to be measured
+    machine = _results.machine()
+    source = _results.source()  # before solving: the code that is about to be measured
     started = datetime.datetime.now(datetime.timezone.utc).isoformat()
 
     print(f"nash_jax: {args.n} states, {n_guesses} guesses ({args.guesses}), "
@@ -400,8 +348,7 @@ def main(argv: list[str] | None = None) -> int:
         "subsample_per_state": per_state,
         "table": lines[1:],
     }
-    _write_json(args.out, report)
-    print(f"wrote {args.out}")
+    _results.write_json(args.out, _plain(report), allow_nan=False)
     return 0
 
 

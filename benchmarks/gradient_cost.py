@@ -34,11 +34,6 @@ Writes every number, machine information and the command line to a JSON file
 
 import argparse
 import datetime
-import hashlib
-import json
-import os
-import platform
-import subprocess
 import sys
 from pathlib import Path
 from typing import Any
@@ -46,13 +41,13 @@ from typing import Any
 import numpy as np
 
 import nash_jax  # first: it sets XLA flags before JAX starts its backend
-from nash_jax._io import atomic_write
 from nash_jax import differentiable_equilibria, value_gradients
 from nash_jax._differentiable import _GridSolution
 
 import equinox as eqx  # noqa: E402
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
+import _results  # noqa: E402  (benchmarks/_results.py)
 from _timing import timed  # noqa: E402  (benchmarks/_timing.py)
 
 RTOL = 1e-4
@@ -260,39 +255,6 @@ def _example(g, gap, order, ok, X, T0):
     }  # fmt: skip
 
 
-def _machine():
-    return {
-        "platform": platform.platform(),
-        "processor": platform.processor() or platform.machine(),
-        "cpu_count": os.cpu_count(),
-        "load_average_1_5_15": list(os.getloadavg()),
-        "jax": jax.__version__,
-        "jax_backend": jax.default_backend(),
-        "nash_jax": nash_jax.__version__,
-    }
-
-
-def _source():
-    root = Path(nash_jax.__file__).resolve().parent
-    digest = hashlib.sha256()
-    for f in sorted(root.rglob("*.py")):
-        digest.update(f.relative_to(root).as_posix().encode() + b"\0" + f.read_bytes())
-    out = {"nash_jax_sources_sha256": digest.hexdigest()}
-    try:
-        out["git_commit"] = subprocess.run(
-            ["git", "-C", str(root.parent), "rev-parse", "HEAD"],
-            capture_output=True, text=True, check=True,
-        ).stdout.strip()  # fmt: skip
-    except (OSError, subprocess.CalledProcessError):
-        pass
-    return out
-
-
-def _write_json(path: Path, obj) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write(path, (json.dumps(obj, indent=1, allow_nan=False) + "\n").encode())
-
-
 def main(argv=None) -> None:
     args = _args(argv)
     started = datetime.datetime.now(datetime.timezone.utc).isoformat()
@@ -326,11 +288,10 @@ def main(argv=None) -> None:
         print(f"three players, {a['gradient_ok']} of {a['n']} states: "
               f"{100 * a['fraction_all_inputs_within_rtol']:.1f}% within {RTOL} "
               "on all inputs")  # fmt: skip
-    result["machine"] = _machine()
-    result["source"] = _source()
+    result["machine"] = _results.machine()
+    result["source"] = _results.source()
     result["finished"] = datetime.datetime.now(datetime.timezone.utc).isoformat()
-    _write_json(args.out, result)
-    print(f"wrote {args.out}")
+    _results.write_json(args.out, result, allow_nan=False)
 
 
 if __name__ == "__main__":

@@ -18,6 +18,8 @@ import numpy as np
 
 import nash_jax  # first: it sets XLA flags before JAX starts its backend
 
+import _results  # noqa: E402  (benchmarks/_results.py)
+
 
 def main() -> None:
     p = argparse.ArgumentParser()
@@ -35,6 +37,7 @@ def main() -> None:
     hit = np.abs(totals - best[:, None]) <= 1e-3 * np.abs(best[:, None])
     report = {
         "command": f"python benchmarks/guess_calibration.py --n {args.n} --seed {args.seed}",
+        "machine": _results.machine(),
         "guesses": seven.tolist(),
         "states_converged": int(np.asarray(eq.converged).sum()),
         "per_guess_converged_rate": np.asarray(eq.guess_converged).mean(0).tolist(),
@@ -49,7 +52,7 @@ def main() -> None:
                      key=lambda c: hit[:, c].any(1).sum())  # fmt: skip
         report["best_subset_per_size"][k] = [list(subset), int(hit[:, subset].any(1).sum())]
     print(json.dumps(report, indent=1))
-    args.out.write_text(json.dumps(report, indent=1))
+    _results.write_json(args.out, report)
 
 
 if __name__ == "__main__":

@@ -23,22 +23,19 @@ file (atomically).
 
 import argparse
 import datetime
-import json
-import os
-import platform
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-import nash_jax  # first: it sets XLA flags before JAX starts its backend
+import nash_jax  # noqa: F401  first: it sets XLA flags before JAX starts its backend
 
 import jax  # noqa: E402
 
 from nash_jax import learn  # noqa: E402
-from nash_jax.data import trajectory_structure  # noqa: E402
+import _results  # noqa: E402  (benchmarks/_results.py)
+from _training_data import TrainingData  # noqa: E402  (benchmarks/_training_data.py)
 
 
 def _args(argv):
@@ -64,26 +61,16 @@ def _block(tree):
 
 def main(argv=None) -> dict:
     args = _args(argv)
-    game = nash_jax.intersection()
-    ds = nash_jax.load_dataset(args.data, game)
-    rng = np.random.default_rng(args.seed)
-    n_total = ds["train"]["grid_index"].shape[0]
-    subsets = [np.sort(rng.choice(n_total, args.n_train, replace=False)) for _ in range(args.models)]
-    used = np.unique(np.concatenate(subsets))
-    y = np.full((n_total, game.n_players, 4), np.nan)
-    sub = {k: v[used] for k, v in ds["train"].items() if isinstance(v, np.ndarray) and v.shape[:1] == (n_total,)}
-    y[used] = trajectory_structure(sub, game)
-    sets = [learn.training_set(ds["train"], game, ds.times, indices=s, structure=y) for s in subsets]
-    capacity = max(s.size for s in sets)
-    sets = [learn.pad_set(s, capacity) for s in sets]
-    x0 = np.asarray(ds["test"]["x0"])
+    data = TrainingData(args.data)
+    game = data.game
+    sets = data.random_sets(args.n_train, args.models, np.random.default_rng(args.seed))
+    x0 = np.asarray(data.dataset["test"]["x0"])
     out: dict = {
         "benchmark": "learning_throughput",
         "command": [sys.executable, *sys.argv],
         "started_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(),
         "args": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()},
-        "machine": {"platform": platform.platform(), "cpu_count": os.cpu_count(), "jax": jax.__version__,
-                    "devices": [str(d) for d in jax.devices()]},  # fmt: skip
+        "machine": _results.machine(),
         "closed_loop": {},
     }
 
@@ -109,20 +96,13 @@ def main(argv=None) -> dict:
               f"{first:.2f} s, after compile median {median:.3f} s (min {min(times):.3f}, max {max(times):.3f})")  # fmt: skip
 
     if not args.skip_training:
-        validation = learn.training_set(ds["validation"], game, ds.times, trajectories=True)
+        validation = data.validation
         opts = learn.TrainOptions(max_epochs=args.epochs, patience=args.epochs + 1, chunk_epochs=args.epochs)
         R = args.runs
         out["training"] = []
         for size in args.sizes:
-            rng = np.random.default_rng(args.seed + size)
-            subsets = [np.sort(rng.choice(n_total, size, replace=False)) for _ in range(R)]
-            used = np.unique(np.concatenate(subsets))
-            sub = {k: v[used] for k, v in ds["train"].items() if isinstance(v, np.ndarray) and v.shape[:1] == (n_total,)}
-            y = np.full((n_total, game.n_players, 4), np.nan)
-            y[used] = trajectory_structure(sub, game)
-            runs = [learn.training_set(ds["train"], game, ds.times, indices=s, structure=y) for s in subsets]
-            cap = max(s.size for s in runs)
-            runs = [learn.pad_set(s, cap) for s in runs]
+            runs = data.random_sets(size, R, np.random.default_rng(args.seed + size))
+            cap = runs[0].size
             train_sets = learn.stack_sets(runs)
             models = learn.make_models(args.kind, game, train_sets, keys[:R])
             singles = learn.unstack_models(models)
@@ -167,12 +147,7 @@ def main(argv=None) -> dict:
                   f"{s_best / v_best:.2f}x (medians {record['ratio_sequential_over_vmapped_median']:.2f}x); "
                   f"max relative difference of the best validation errors {diff:.2e}", flush=True)  # fmt: skip
 
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=args.out.parent, suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump(out, f, indent=1)
-    os.replace(tmp, args.out)
-    print(f"wrote {args.out}")
+    _results.write_json(args.out, out)
     return out
 
 

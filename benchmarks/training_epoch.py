@@ -13,22 +13,20 @@ JSON (machine, load average, command line).
 """
 
 import argparse
-import json
 import os
-import platform
 import sys
 from pathlib import Path
 
 import numpy as np
 
-import nash_jax  # first: it sets XLA flags before JAX starts its backend
+import nash_jax  # noqa: F401  first: it sets XLA flags before JAX starts its backend
 
 import jax  # noqa: E402
 
 from nash_jax import learn  # noqa: E402
-from nash_jax._io import atomic_write  # noqa: E402
-from nash_jax.data import trajectory_structure  # noqa: E402
+import _results  # noqa: E402  (benchmarks/_results.py)
 from _timing import timed  # noqa: E402  (benchmarks/_timing.py)
+from _training_data import TrainingData  # noqa: E402  (benchmarks/_training_data.py)
 
 
 def _args(argv):
@@ -50,26 +48,17 @@ def _rows(s, n):
 
 def main(argv=None) -> dict:
     args = _args(argv)
-    game = nash_jax.intersection()
-    ds = nash_jax.load_dataset(args.data, game)
-    train = ds["train"]
-    N = train["grid_index"].shape[0]
-    structure = trajectory_structure(train, game)
-    validation = learn.training_set(ds["validation"], game, ds.times, trajectories=True)
+    data = TrainingData(args.data)
+    validation = data.validation
     variants = {"paper validation": (validation, 1.0), "8-sample validation": (_rows(validation, 8), 1.0),
                 "8-sample validation, no trajectory term": (_rows(validation, 8), 0.0)}  # fmt: skip
     out = {"benchmark": "training_epoch", "command": [sys.executable, *sys.argv], "args": {k: str(v) for k, v in vars(args).items()},
-           "machine": {"platform": platform.platform(), "cpu_count": os.cpu_count(), "jax": jax.__version__,
-                       "devices": [str(d) for d in jax.devices()], "load_before": os.getloadavg()},
-           "validation_samples": int(validation.size), "results": []}  # fmt: skip
+           "machine": _results.machine(), "validation_samples": int(validation.size), "results": []}  # fmt: skip
     for kind in args.kinds:
         for size in args.sizes:
             for R in args.runs:
-                rng = np.random.default_rng([args.seed, size, R])
-                sets = [learn.training_set(train, game, ds.times, indices=np.sort(rng.choice(N, size, replace=False)),
-                                           structure=structure, capacity=31 * size) for _ in range(R)]  # fmt: skip
-                sets = learn.stack_sets(sets)
-                models = learn.make_models(kind, game, sets, jax.random.split(jax.random.key(args.seed), R))
+                sets = learn.stack_sets(data.random_sets(size, R, np.random.default_rng([args.seed, size, R])))
+                models = learn.make_models(kind, data.game, sets, jax.random.split(jax.random.key(args.seed), R))
                 for name, (val, weight) in variants.items():
                     if kind == "value" and weight == 0.0:
                         continue  # the value network has no trajectory term
@@ -82,10 +71,8 @@ def main(argv=None) -> dict:
                     out["results"].append(row)
                     print(f"{kind:8s} {size:4d} trajectories x {R:2d} runs, {name:40s}: {row['ms_per_epoch']:8.2f} ms/epoch "
                           f"({row['ms_per_run_epoch']:.2f} ms per run-epoch)", flush=True)  # fmt: skip
-    out["machine"]["load_after"] = os.getloadavg()
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write(args.out, (json.dumps(out, indent=1) + "\n").encode())
-    print(f"wrote {args.out}")
+    out["load_average_after"] = os.getloadavg()
+    _results.write_json(args.out, out)
     return out
 
 

@@ -486,19 +486,26 @@ def differentiable_equilibria(
 
     **Returns:** a `DifferentiableEquilibrium` with a leading axis `N` on every field.
     """
-    enable_x64()
-    t0 = _check_batch(game, x0, t0, warm_start)
-    warm = _GridSolution(warm_start.ts, warm_start.states, warm_start.costates)
+    x0, t0, warm = _batch_inputs(game, x0, t0, warm_start)
     settings = dict(
         options=options, tol=tol, max_iterations=max_iterations, max_condition=max_condition
     )
-    return _batched(game, jnp.asarray(x0, jnp.float64), t0, warm, settings)
+    return _batched(game, x0, t0, warm, settings)
 
 
 class _GridSolution(eqx.Module):
     ts: Array
     states: Array
     costates: Array
+
+
+def _batch_inputs(game, x0, t0, warm_start):
+    """The batch entry points' common start: float64 on, the inputs checked
+    (`_check_batch`), `x0` as float64, `t0 (N,)` and the warm start's grid solution."""
+    enable_x64()
+    t0 = _check_batch(game, x0, t0, warm_start)
+    warm = _GridSolution(warm_start.ts, warm_start.states, warm_start.costates)
+    return jnp.asarray(x0, jnp.float64), t0, warm
 
 
 # ---------------------------------------------------------------------------------------
@@ -586,8 +593,6 @@ def value_gradients(
 
     **Returns:** a `ValueGradients` with a leading axis `N`.
     """
-    enable_x64()
-    t0 = _check_batch(game, x0, t0, warm_start)
-    warm = _GridSolution(warm_start.ts, warm_start.states, warm_start.costates)
+    x0, t0, warm = _batch_inputs(game, x0, t0, warm_start)
     settings = dict(options=options, tol=tol, max_iterations=max_iterations)
-    return _value_gradients_batched(game, jnp.asarray(x0, jnp.float64), t0, warm, settings)
+    return _value_gradients_batched(game, x0, t0, warm, settings)

@@ -7,12 +7,19 @@ switch it on lazily inside `nash_jax.intersection` / `nash_jax.solve`, which wou
 arrays made earlier in float32).
 """
 
-import nash_jax  # noqa: F401  (first: sets XLA flags before the backend starts)
+import nash_jax  # first: sets XLA flags before the backend starts
 
 import jax
 import pytest
 
 jax.config.update("jax_enable_x64", True)
+
+
+@pytest.fixture(scope="session")
+def game() -> nash_jax.IntersectionGame:
+    """The paper's intersection game with SPEC.md's values (test modules that need other
+    parameters define their own `game`)."""
+    return nash_jax.intersection()
 
 
 @pytest.fixture

@@ -30,11 +30,6 @@ class _Constant(eqx.Module):
 _score = eqx.filter_jit(A.compliance_score)
 
 
-@pytest.fixture(scope="module")
-def game():
-    return nash_jax.intersection()
-
-
 def test_compliant_structure_scores_zero(game) -> None:
     # no step (q = 0): lambda_hat_d = alpha, lambda_hat_v linear: exactly PMP's co-state
     # equation wherever phi = 0, whatever lambda_v(T)

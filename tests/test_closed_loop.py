@@ -13,11 +13,6 @@ from nash_jax import learn
 from nash_jax.data import collisions
 
 
-@pytest.fixture(scope="module")
-def game():
-    return nash_jax.intersection()
-
-
 def _const(game, u1, u2):
     """A model whose controls are `(u1, u2)` at every `(x, t)` (no interaction, `lambda_v
     = 2 u` up to `alpha (T - t)`)."""

@@ -29,11 +29,6 @@ SHARD = 2
 
 
 @pytest.fixture(scope="module")
-def game():
-    return nash_jax.intersection()
-
-
-@pytest.fixture(scope="module")
 def free():
     return nash_jax.intersection(b=0.0)
 

@@ -74,11 +74,6 @@ def calls(monkeypatch):
     return made
 
 
-@pytest.fixture(scope="module")
-def game():
-    return nash_jax.intersection()
-
-
 @pytest.fixture
 def dataset(game):
     """A `Dataset` of 12 fake trajectories (split `train`), as `load_dataset` returns one."""

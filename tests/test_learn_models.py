@@ -64,11 +64,6 @@ def _arrays(tree):
 
 
 @pytest.fixture(scope="module")
-def game():
-    return nash_jax.intersection()
-
-
-@pytest.fixture(scope="module")
 def split(game):
     return synthetic_split(game, 12, seed=0)
 

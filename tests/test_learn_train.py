@@ -10,20 +10,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from test_learn_models import TIMES, synthetic_split
+from test_learn_models import TIMES, _arrays, synthetic_split
 
 import nash_jax
 from nash_jax import learn
 from nash_jax.learn._normalisation import identity
-
-
-def _arrays(tree):
-    return jax.tree.leaves(eqx.filter(tree, eqx.is_array))
-
-
-@pytest.fixture(scope="module")
-def game():
-    return nash_jax.intersection()
 
 
 @pytest.fixture(scope="module")

@@ -85,11 +85,6 @@ def _swap_costates(lam):
 
 
 @pytest.fixture(scope="module")
-def game() -> nash_jax.IntersectionGame:
-    return nash_jax.intersection()
-
-
-@pytest.fixture(scope="module")
 def main(game):
     """The default game on STATES / T0 in padded lane batches of 4; records `progress`."""
     calls = []

@@ -32,11 +32,6 @@ REAL_STATES = np.array(
 )
 
 
-@pytest.fixture(scope="module")
-def game():
-    return nash_jax.intersection()
-
-
 def _synthetic(game, ys):
     """Co-states `(N, K, 2, 4)` and controls `(N, K, 2)` of the structures `ys (N, 2, 4)`
     on `TS` (player i's co-state on the joint state: its own entries filled)."""
