@@ -51,6 +51,23 @@ def test_step_without_interaction_scores_its_l2_norm(game) -> None:
         assert a == pytest.approx(expected, rel=2.0 / steps)
 
 
+def test_affine_costate_field_is_the_games_costate_dynamics(game) -> None:
+    # the backward integration uses lambda' = lambda M + b; it must be the game's
+    # co-state equation at the controls of lambda_hat, for any co-states, also where the
+    # players interact (collision penalty active)
+    rng = np.random.default_rng(3)
+    inside = [np.array([35.0, 18.0, 36.0, 18.0]), np.array([36.5, 19.0, 35.0, 17.0])]
+    for x in [APART] + inside:
+        lam_hat = jnp.asarray(rng.normal(size=(2, 4)) * 10)
+        lam = jnp.asarray(rng.normal(size=(2, 4)) * 10)
+        m, b = A._affine_costate_field(game, jnp.asarray(x), lam_hat)
+        u = nash_jax.equilibrium_controls(game, jnp.asarray(x), lam_hat)
+        expected = nash_jax.costate_dynamics(game, jnp.asarray(x), lam, u)
+        np.testing.assert_allclose(np.asarray(lam @ m + b), np.asarray(expected), rtol=1e-12, atol=1e-9)
+        # b = grad_x l: zero far apart, the penalty's gradient inside the zone
+        assert (np.abs(np.asarray(b)).max() > 1.0) == (x is not APART)
+
+
 def test_scores_are_vectorised_and_mask_the_horizon(game) -> None:
     y = jnp.array([[2.0, 0.5, 1.5, 40.0], [-1.0, 0.2, 0.9, -15.0]])
     x0 = np.array([APART, [16.0, 19.0, 17.0, 21.0], [18.0, 24.0, 15.5, 18.5]])

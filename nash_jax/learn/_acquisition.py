@@ -8,9 +8,18 @@ For a candidate game start `(x0, t0)` and a model predicting the co-state struct
    (`structured_costate`; each player's own entries `(d_i, v_i)`, the others zero);
 2. `x_hat`: the predicted controls `u_hat_i(t) = argmax H_i` (the game's control law at
    `lambda_hat(t)`) rolled forward from `x0` (RK4, `steps` equal steps on `[t0, T]`);
-3. `lambda_tilde`: the game's co-state dynamics `lambda_i' = -grad_x H_i` (`nash_jax.
-   costate_dynamics`, autodiff) integrated backward from `(x_hat(T), lambda_hat(T))` along
-   the same controls (the state is integrated back with them, so it retraces `x_hat`);
+3. `lambda_tilde`: the game's co-state dynamics `lambda_i' = -grad_x H_i` integrated
+   backward from `lambda_hat(T)` along `(x_hat, u_hat)` (RK4, the same steps). Along a
+   known trajectory this equation is affine in the co-states, `lambda' = lambda M(t) +
+   b(t)` with `M = -df/dx` and `b = costate_dynamics(game, x, 0, u)` (both by autodiff of
+   the game), so `M` and `b` are evaluated at every RK4 stage time at once (`x_hat` at the
+   step midpoints by cubic Hermite interpolation of the forward solution), each step's
+   RK4 update is built in parallel as the affine map it is, and only the `steps` small
+   products `lambda_k = lambda_{k+1} Phi_k + c_k` remain sequential. (Integrating the state
+   and co-states backward together instead, with the control law at every stage, took
+   2.2x as long for one model; its scores differ by 2e-8 relative in the median, at most
+   5 % near the collision zone, with the same 10 top states and best start times on every
+   pool compared: docs/RESULTS.md.)
 4. the score `a = ||lambda_hat - lambda_tilde||_2` over the own entries of every player,
    as an L2 norm in time: `sqrt(sum_k dt ||lambda_hat(t_k) - lambda_tilde(t_k)||^2)` on the
    `steps + 1` grid points.
@@ -84,16 +93,40 @@ class _Forward(eqx.Module):
         return game.dynamics(x, equilibrium_controls(game, x, lam))
 
 
-class _Backward(eqx.Module):
-    """`(x, lambda)' = (f(x, u_hat(t)), -grad_x H(x, lambda, u_hat(t)))`."""
+def _rows_times(a, B):
+    """`a @ B` over the last axis of `a` as an elementwise product and sum (tiny batched
+    matmuls are slow on CPU under vmap)."""
+    return jnp.sum(a[..., :, None] * B, axis=-2)
 
-    y: Float[Array, "players 4"]
 
-    def __call__(self, t, z, game):
-        x, lam = z
-        lam_hat = predicted_costate_trajectory(game, self.y, t[None])[0]
-        u = equilibrium_controls(game, x, lam_hat)
-        return game.dynamics(x, u), costate_dynamics(game, x, lam, u)
+def _affine_costate_field(game, x, lam_hat):
+    """The co-state equation at `(x, u_hat)`, `u_hat` the control law at `lam_hat`, as
+    the affine map `lambda -> lambda M + b` on the `(P, n)` co-states.
+
+    `H_i = lambda_i^T f(x, u) - l_i(x, u_i)` is linear in `lambda_i`, so `lambda_i' =
+    -grad_x H_i = -lambda_i (df/dx) + grad_x l_i`: `M = -df/dx` (autodiff of the game's
+    dynamics) and `b = costate_dynamics(game, x, 0, u)` (the game's co-state dynamics at
+    zero co-states). Returns `(M (n, n), b (P, n))`.
+    """
+    u = equilibrium_controls(game, x, lam_hat)
+    dfdx = jax.jacfwd(lambda z: game.dynamics(z, u))(x)
+    return -dfdx, costate_dynamics(game, x, jnp.zeros_like(lam_hat), u)
+
+
+def _rk4_affine_step(start, middle, end, h):
+    """One RK4 step of `lambda' = lambda M(t) + b(t)` with step `h` (negative: backward)
+    as the affine map `lambda -> lambda Phi + c` it is; `start`, `middle`, `end` are the
+    `(M, b)` at the step's first, middle and last time. Returns `(Phi (n, n), c (P, n))`.
+    """
+    (m1, b1), (mm, bm), (m4, b4) = start, middle, end
+    eye = jnp.eye(m1.shape[-1], dtype=m1.dtype)
+    # stage k_j = lambda P_j + q_j
+    p1, q1 = m1, b1
+    p2, q2 = _rows_times(eye + 0.5 * h * p1, mm), _rows_times(0.5 * h * q1, mm) + bm
+    p3, q3 = _rows_times(eye + 0.5 * h * p2, mm), _rows_times(0.5 * h * q2, mm) + bm
+    p4, q4 = _rows_times(eye + h * p3, m4), _rows_times(h * q3, m4) + b4
+    phi = eye + h / 6 * (p1 + 2 * p2 + 2 * p3 + p4)
+    return phi, h / 6 * (q1 + 2 * q2 + 2 * q3 + q4)
 
 
 def compliance_score(
@@ -118,17 +151,31 @@ def compliance_score(
     x0 = jnp.asarray(x0, dtype)
     T = game.horizon
     t0 = jnp.minimum(jnp.asarray(t0, dtype), T)
-    solver = RK4()
-    xs = integrate_fixed(diffrax.ODETerm(_Forward(y)), solver, x0, t0, T, steps, game, save_steps=True)
-    lam_hat = predicted_costate_trajectory(game, y, jnp.linspace(t0, T, steps + 1))
-    z_T = (xs[-1], lam_hat[-1])
-    _, lam_back = integrate_fixed(diffrax.ODETerm(_Backward(y)), solver, z_T, T, t0, steps, game, save_steps=True)
-    lam_tilde = lam_back[::-1]
+    h = (T - t0) / steps
+    xs = integrate_fixed(diffrax.ODETerm(_Forward(y)), RK4(), x0, t0, T, steps, game, save_steps=True)
+    # the step's grid points (even indices) and midpoints (odd), where RK4 evaluates
+    lam_all = predicted_costate_trajectory(game, y, t0 + 0.5 * h * jnp.arange(2 * steps + 1))
+    lam_hat = lam_all[::2]
+    # x_hat at the midpoints: cubic Hermite interpolation of the forward solution
+    fs = jax.vmap(lambda x, lam: game.dynamics(x, equilibrium_controls(game, x, lam)))(xs, lam_hat)
+    x_mid = 0.5 * (xs[:-1] + xs[1:]) + h / 8 * (fs[:-1] - fs[1:])
+    x_all = jnp.concatenate([jnp.stack([xs[:-1], x_mid], 1).reshape(-1, x0.shape[0]), xs[-1:]])
+    m, b = jax.vmap(lambda x, lam: _affine_costate_field(game, x, lam))(x_all, lam_all)
+    # step k goes back from t_{k+1} to t_k: all steps' affine maps at once
+    phi, c = jax.vmap(lambda *mb: _rk4_affine_step(*mb, -h))(
+        (m[2::2], b[2::2]), (m[1::2], b[1::2]), (m[:-2:2], b[:-2:2])
+    )
+
+    def back(lam, step):
+        lam = _rows_times(lam, step[0]) + step[1]
+        return lam, lam
+
+    _, lam_back = jax.lax.scan(back, lam_hat[-1], (phi, c), reverse=True)
+    lam_tilde = jnp.concatenate([lam_back, lam_hat[-1:]])
     d_idx, v_idx = _own_indices(game)
     players = np.arange(game.n_players)
     diff = (lam_hat - lam_tilde)[:, players[:, None], np.stack([d_idx, v_idx], -1)]
-    dt = (T - t0) / steps
-    return jnp.sqrt(dt * jnp.sum(diff**2))
+    return jnp.sqrt(h * jnp.sum(diff**2))
 
 
 @eqx.filter_jit
