@@ -83,14 +83,18 @@ def predicted_costate_trajectory(
     return jax.vmap(lambda d, v: _full_costate(game, d, v))(lam_d, lam_v)
 
 
+def _controlled_dynamics(game, x, lam_hat):
+    """`f(x, u_hat)`, `u_hat` the control law at the co-states `lam_hat`."""
+    return game.dynamics(x, equilibrium_controls(game, x, lam_hat))
+
+
 class _Forward(eqx.Module):
     """`x' = f(x, u_hat(t))`, `u_hat` the control law at the structure's co-states."""
 
     y: Float[Array, "players 4"]
 
     def __call__(self, t, x, game):
-        lam = predicted_costate_trajectory(game, self.y, t[None])[0]
-        return game.dynamics(x, equilibrium_controls(game, x, lam))
+        return _controlled_dynamics(game, x, predicted_costate_trajectory(game, self.y, t[None])[0])
 
 
 def _rows_times(a, B):
@@ -157,7 +161,7 @@ def compliance_score(
     lam_all = predicted_costate_trajectory(game, y, t0 + 0.5 * h * jnp.arange(2 * steps + 1))
     lam_hat = lam_all[::2]
     # x_hat at the midpoints: cubic Hermite interpolation of the forward solution
-    fs = jax.vmap(lambda x, lam: game.dynamics(x, equilibrium_controls(game, x, lam)))(xs, lam_hat)
+    fs = jax.vmap(lambda x, lam: _controlled_dynamics(game, x, lam))(xs, lam_hat)
     x_mid = 0.5 * (xs[:-1] + xs[1:]) + h / 8 * (fs[:-1] - fs[1:])
     x_all = jnp.concatenate([jnp.stack([xs[:-1], x_mid], 1).reshape(-1, x0.shape[0]), xs[-1:]])
     m, b = jax.vmap(lambda x, lam: _affine_costate_field(game, x, lam))(x_all, lam_all)
