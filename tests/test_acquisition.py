@@ -60,8 +60,8 @@ def test_affine_costate_field_is_the_games_costate_dynamics(game) -> None:
     for x in [APART] + inside:
         lam_hat = jnp.asarray(rng.normal(size=(2, 4)) * 10)
         lam = jnp.asarray(rng.normal(size=(2, 4)) * 10)
-        m, b = A._affine_costate_field(game, jnp.asarray(x), lam_hat)
         u = nash_jax.equilibrium_controls(game, jnp.asarray(x), lam_hat)
+        m, b = A._affine_costate_field(game, jnp.asarray(x), u)
         expected = nash_jax.costate_dynamics(game, jnp.asarray(x), lam, u)
         np.testing.assert_allclose(np.asarray(lam @ m + b), np.asarray(expected), rtol=1e-12, atol=1e-9)
         # b = grad_x l: zero far apart, the penalty's gradient inside the zone

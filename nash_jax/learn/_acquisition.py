@@ -83,18 +83,14 @@ def predicted_costate_trajectory(
     return jax.vmap(lambda d, v: _full_costate(game, d, v))(lam_d, lam_v)
 
 
-def _controlled_dynamics(game, x, lam_hat):
-    """`f(x, u_hat)`, `u_hat` the control law at the co-states `lam_hat`."""
-    return game.dynamics(x, equilibrium_controls(game, x, lam_hat))
-
-
 class _Forward(eqx.Module):
     """`x' = f(x, u_hat(t))`, `u_hat` the control law at the structure's co-states."""
 
     y: Float[Array, "players 4"]
 
     def __call__(self, t, x, game):
-        return _controlled_dynamics(game, x, predicted_costate_trajectory(game, self.y, t[None])[0])
+        lam = predicted_costate_trajectory(game, self.y, t[None])[0]
+        return game.dynamics(x, equilibrium_controls(game, x, lam))
 
 
 def _rows_times(a, B):
@@ -103,18 +99,25 @@ def _rows_times(a, B):
     return jnp.sum(a[..., :, None] * B, axis=-2)
 
 
-def _affine_costate_field(game, x, lam_hat):
-    """The co-state equation at `(x, u_hat)`, `u_hat` the control law at `lam_hat`, as
-    the affine map `lambda -> lambda M + b` on the `(P, n)` co-states.
+def _affine_costate_field(game, x, u):
+    """The co-state equation at `(x, u)` as the affine map `lambda -> lambda M + b` on the
+    `(P, n)` co-states.
 
     `H_i = lambda_i^T f(x, u) - l_i(x, u_i)` is linear in `lambda_i`, so `lambda_i' =
     -grad_x H_i = -lambda_i (df/dx) + grad_x l_i`: `M = -df/dx` (autodiff of the game's
     dynamics) and `b = costate_dynamics(game, x, 0, u)` (the game's co-state dynamics at
     zero co-states). Returns `(M (n, n), b (P, n))`.
     """
-    u = equilibrium_controls(game, x, lam_hat)
     dfdx = jax.jacfwd(lambda z: game.dynamics(z, u))(x)
-    return -dfdx, costate_dynamics(game, x, jnp.zeros_like(lam_hat), u)
+    zero = jnp.zeros((game.n_players, game.state_dim), x.dtype)
+    return -dfdx, costate_dynamics(game, x, zero, u)
+
+
+def _interleave(grid, middle):
+    """Grid-point values `(K + 1, ...)` and step-midpoint values `(K, ...)` in time order,
+    `(2K + 1, ...)`."""
+    pairs = jnp.stack([grid[:-1], middle], 1).reshape(-1, *grid.shape[1:])
+    return jnp.concatenate([pairs, grid[-1:]])
 
 
 def _rk4_affine_step(start, middle, end, h):
@@ -160,11 +163,14 @@ def compliance_score(
     # the step's grid points (even indices) and midpoints (odd), where RK4 evaluates
     lam_all = predicted_costate_trajectory(game, y, t0 + 0.5 * h * jnp.arange(2 * steps + 1))
     lam_hat = lam_all[::2]
+    controls = jax.vmap(lambda x, lam: equilibrium_controls(game, x, lam))
+    u_grid = controls(xs, lam_hat)
     # x_hat at the midpoints: cubic Hermite interpolation of the forward solution
-    fs = jax.vmap(lambda x, lam: _controlled_dynamics(game, x, lam))(xs, lam_hat)
+    fs = jax.vmap(game.dynamics)(xs, u_grid)
     x_mid = 0.5 * (xs[:-1] + xs[1:]) + h / 8 * (fs[:-1] - fs[1:])
-    x_all = jnp.concatenate([jnp.stack([xs[:-1], x_mid], 1).reshape(-1, x0.shape[0]), xs[-1:]])
-    m, b = jax.vmap(lambda x, lam: _affine_costate_field(game, x, lam))(x_all, lam_all)
+    x_all = _interleave(xs, x_mid)
+    u_all = _interleave(u_grid, controls(x_mid, lam_all[1::2]))
+    m, b = jax.vmap(lambda x, u: _affine_costate_field(game, x, u))(x_all, u_all)
     # step k goes back from t_{k+1} to t_k: all steps' affine maps at once
     phi, c = jax.vmap(lambda *mb: _rk4_affine_step(*mb, -h))(
         (m[2::2], b[2::2]), (m[1::2], b[1::2]), (m[:-2:2], b[:-2:2])
