@@ -97,11 +97,7 @@ def _linearise(
     zs = shooting.node_states(y, x0)
     h = shooting.segment_duration(t0)
 
-    def flow_and_jac(z):
-        jac, end = jax.jacfwd(lambda w: (shooting._flow(w, h),) * 2, has_aux=True)(z)
-        return end, jac
-
-    ends, jacs = jax.vmap(flow_and_jac)(zs)
+    ends, jacs = jax.vmap(shooting._flow_and_jacobian, in_axes=(0, None))(zs, h)
     defects = ends[:-1] - zs[1:]
     terminal = shooting.terminal_residual(ends[-1])
     c_jac = jax.jacfwd(shooting.terminal_residual)(ends[-1])

@@ -153,6 +153,44 @@ def segment_flow(
     return integrate_fixed(term, RK4(), z0, 0.0, duration, steps, args=game)
 
 
+class _VariationalField(eqx.Module):
+    """The BVP vector field on `active` components together with its variational
+    equation: on `(w, J)`, `(F(w), dF/dw(w) J)`. RK4 on this augmented system gives the
+    exact Jacobian of the RK4 flow of `F` (explicit Runge--Kutta methods commute with
+    linearisation), with the field's Jacobian taken once per stage by forward mode from
+    unit tangents and applied to `J` as a small dense product: 2.2x cheaper than
+    `jax.jacfwd` through the whole flow, whose tangents are dense (512 lanes x 30
+    segments on the 2-core CPU: 0.26 against 0.56 s)."""
+
+    field: _Field
+
+    def __call__(self, t, y, game):
+        w, J = y
+        A, dw = jax.jacfwd(lambda v: (self.field(t, v, game),) * 2, has_aux=True)(w)
+        # a broadcast sum, not `@`: batched tiny matmuls are slow on CPU under vmap
+        return dw, jnp.sum(A[:, :, None] * J[None, :, :], axis=1)
+
+
+def segment_flow_and_jacobian(
+    game: AbstractGame,
+    z0: Float[Array, " bvp"],
+    duration: Float[Array, ""],
+    steps: int,
+    active: tuple[int, ...] | None = None,
+) -> tuple[Float[Array, " bvp"], Float[Array, "bvp bvp"]]:
+    """`segment_flow` and its Jacobian in `z0`, by RK4 on the variational equation (the
+    same steps, so the Jacobian is the RK4 flow's own, to roundoff).
+
+    **Arguments:** as `segment_flow`.
+
+    **Returns:** `(z_end, d z_end / d z0)`, shapes `(a,)` and `(a, a)` (`a`: the number of
+    components integrated).
+    """
+    term = diffrax.ODETerm(_VariationalField(_Field(active)))
+    y0 = (z0, jnp.eye(z0.shape[0], dtype=z0.dtype))
+    return integrate_fixed(term, RK4(), y0, 0.0, duration, steps, args=game)
+
+
 def segment_trajectory(
     game: AbstractGame,
     z0: Float[Array, " bvp"],

@@ -10,7 +10,7 @@ import optimistix as optx
 from jaxtyping import Array, Float, Int, Scalar
 
 from ._game import AbstractGame
-from ._integrate import segment_flow
+from ._integrate import segment_flow, segment_flow_and_jacobian
 from ._pmp import terminal_costates
 
 
@@ -70,6 +70,11 @@ class MultipleShooting(eqx.Module):
     def _flow(self, w, h):
         return segment_flow(self.game, w, h, self.steps_per_segment, self.active)
 
+    def _flow_and_jacobian(self, w, h):
+        return segment_flow_and_jacobian(
+            self.game, w, h, self.steps_per_segment, self.active
+        )
+
     def terminal_residual(self, w_end: Float[Array, " a"]) -> Float[Array, " m"]:
         n = self.game.state_dim
         x, lam = w_end[:n], w_end[n:]
@@ -92,11 +97,7 @@ class MultipleShooting(eqx.Module):
         zs = self.node_states(y, x0)
         h = self.segment_duration(t0)
 
-        def flow_and_jac(z):
-            jac, end = jax.jacfwd(lambda w: (self._flow(w, h),) * 2, has_aux=True)(z)
-            return end, jac
-
-        ends, jacs = jax.vmap(flow_and_jac)(zs)
+        ends, jacs = jax.vmap(self._flow_and_jacobian, in_axes=(0, None))(zs, h)
         defects = ends[:-1] - zs[1:]
         c = self.terminal_residual(ends[-1])
         c_jac = jax.jacfwd(self.terminal_residual)(ends[-1])

@@ -258,3 +258,32 @@ def test_pmp_vector_field_is_differentiable(game, params) -> None:
     J = np.asarray(jax.jit(jax.jacfwd(F))(jnp.asarray(y)))
     J_ref = sr.fun_jac(np.zeros(1), y[:, None], params)[:, :, 0]
     np.testing.assert_allclose(J, J_ref, rtol=1e-10, atol=1e-8)
+
+
+@pytest.mark.parametrize("active", [None, "detected"])
+def test_segment_jacobian_by_variational_equation_is_the_flows_jacobian(game, key, active) -> None:
+    """`segment_flow_and_jacobian` (RK4 on the variational equation, what Newton uses)
+    returns the end point of `segment_flow` and its forward-mode Jacobian, for segments that
+    start in, and pass through, the collision zone (where the penalty's Hessian moves the
+    co-states) and with the controls on and off their bounds."""
+    from nash_jax._integrate import segment_flow, segment_flow_and_jacobian
+
+    act = nash_jax.active_components(game) if active == "detected" else None
+    z = np.asarray(_random_bvp_states(key, 6))
+    z[:3, [0, 2]] = np.array([[30.0, 31.0], [34.0, 36.5], [36.0, 37.0]])  # into the box
+    if act is not None:
+        z = z[:, np.asarray(act)]
+    duration = 0.3
+
+    @jax.jit
+    @jax.vmap
+    def both(w):
+        end, jac = segment_flow_and_jacobian(game, w, duration, 10, act)
+        ref_jac = jax.jacfwd(lambda v: segment_flow(game, v, duration, 10, act))(w)
+        return end, jac, segment_flow(game, w, duration, 10, act), ref_jac
+
+    end, jac, ref_end, ref_jac = map(np.asarray, both(jnp.asarray(z)))
+    np.testing.assert_array_equal(end, ref_end)
+    scale = np.max(np.abs(ref_jac), axis=(1, 2), keepdims=True)
+    np.testing.assert_allclose(jac / scale, ref_jac / scale, rtol=0, atol=1e-13)
+    assert np.max(np.abs(ref_jac - np.eye(z.shape[1]))) > 1e-2  # a non-trivial Jacobian
