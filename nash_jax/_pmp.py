@@ -6,6 +6,7 @@ control maximises its Hamiltonian, `lambda_i' = -grad_x H_i` and
 so the co-states of all players form a `(P, n)` array.
 """
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -126,6 +127,27 @@ def pmp_vector_field(
     return game.dynamics(x, u), costate_dynamics(game, x, costates, u)
 
 
+@eqx.filter_jit
+def _field_dependencies(game: AbstractGame, key, samples: int):
+    """Where the BVP vector field's Jacobian is nonzero at any of `samples` random points
+    (one compiled program: eagerly, the nested autodiff took ~10 s of dispatch here)."""
+    n, P = game.state_dim, game.n_players
+    kx, kl = jax.random.split(key)
+    box = game.initial_state_box()
+    lo, hi = (jnp.zeros(n) - 1.0, jnp.zeros(n) + 1.0) if box is None else box
+    centre, spread = 0.5 * (lo + hi), jnp.maximum(hi - lo, 1.0)
+    xs = centre + 4 * spread * jax.random.normal(kx, (samples, n), dtype=centre.dtype)
+    lams = 0.1 * jax.random.normal(kl, (samples, P, n), dtype=centre.dtype)
+
+    def field(z):
+        x, lam = z[:n], z[n:].reshape(P, n)
+        dx, dlam = pmp_vector_field(game, x, lam)
+        return jnp.concatenate([dx, dlam.reshape(-1)])
+
+    zs = jnp.concatenate([xs, lams.reshape(samples, -1)], axis=1)
+    return jnp.any(jnp.abs(jax.vmap(jax.jacfwd(field))(zs)) > 0, axis=0)
+
+
 def active_components(
     game: AbstractGame, key: jax.Array | None = None, samples: int = 16
 ) -> tuple[int, ...]:
@@ -142,23 +164,9 @@ def active_components(
 
     **Returns:** sorted indices into `z`, starting with `0..n-1`.
     """
-    n, P = game.state_dim, game.n_players
+    n = game.state_dim
     key = jax.random.PRNGKey(0) if key is None else key
-    kx, kl = jax.random.split(key)
-    box = game.initial_state_box()
-    lo, hi = (jnp.zeros(n) - 1.0, jnp.zeros(n) + 1.0) if box is None else box
-    centre, spread = 0.5 * (lo + hi), jnp.maximum(hi - lo, 1.0)
-    xs = centre + 4 * spread * jax.random.normal(kx, (samples, n), dtype=centre.dtype)
-    lams = 0.1 * jax.random.normal(kl, (samples, P, n), dtype=centre.dtype)
-
-    def field(z):
-        x, lam = z[:n], z[n:].reshape(P, n)
-        dx, dlam = pmp_vector_field(game, x, lam)
-        return jnp.concatenate([dx, dlam.reshape(-1)])
-
-    zs = jnp.concatenate([xs, lams.reshape(samples, -1)], axis=1)
-    jac = jax.vmap(jax.jacfwd(field))(zs)
-    depends = np.asarray(jnp.any(jnp.abs(jac) > 0, axis=0))  # [a, b]: F_a uses z_b
+    depends = np.asarray(_field_dependencies(game, key, samples))  # [a, b]: F_a uses z_b
     active = set(range(n))
     while True:
         grown = active | {b for a in active for b in np.flatnonzero(depends[a])}

@@ -39,12 +39,28 @@ class MultipleShooting(eqx.Module):
     `active` (from `nash_jax.active_components`) restricts the system to the components
     of `z = (x, lambda)` the trajectory depends on (`a = n + m` of them); `None` keeps all
     `n + P n`.
+
+    `jacobian` says how the segment Jacobians are taken; both give the RK4 flow's own
+    Jacobian, to roundoff. `"forward"`: `jax.jacfwd` through the flow. `"variational"`:
+    RK4 on the variational equation (`segment_flow_and_jacobian`). Which is faster depends
+    on how XLA fuses the field: on the 2-core CPU, for the intersection game's 8 active
+    components the variational one took 0.19-0.27 s against 0.47-0.51 s (512 lanes x 30
+    segments), for its 12 full components 0.52-0.58 s against 0.15-0.17 s (128 lanes);
+    `solve` uses it for the Newton iterations on the active system.
     """
 
     game: AbstractGame
     num_segments: int = eqx.field(static=True)
     steps_per_segment: int = eqx.field(static=True)
     active: tuple[int, ...] | None = eqx.field(static=True, default=None)
+    jacobian: str = eqx.field(static=True, default="forward")
+
+    def __check_init__(self):
+        if self.jacobian not in ("forward", "variational"):
+            raise ValueError(
+                f"MultipleShooting: `jacobian` must be 'forward' or 'variational', got "
+                f"{self.jacobian!r}"
+            )
 
     def _costate_index(self):
         """Indices of the active co-state entries in the flat `(P n,)` co-states."""
@@ -71,9 +87,12 @@ class MultipleShooting(eqx.Module):
         return segment_flow(self.game, w, h, self.steps_per_segment, self.active)
 
     def _flow_and_jacobian(self, w, h):
-        return segment_flow_and_jacobian(
-            self.game, w, h, self.steps_per_segment, self.active
-        )
+        if self.jacobian == "variational":
+            return segment_flow_and_jacobian(
+                self.game, w, h, self.steps_per_segment, self.active
+            )
+        jac, end = jax.jacfwd(lambda v: (self._flow(v, h),) * 2, has_aux=True)(w)
+        return end, jac
 
     def terminal_residual(self, w_end: Float[Array, " a"]) -> Float[Array, " m"]:
         n = self.game.state_dim

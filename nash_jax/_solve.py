@@ -54,8 +54,12 @@ class SolverOptions(eqx.Module):
         if not self.tol > 0:
             raise ValueError(f"SolverOptions: `tol` must be > 0, got {self.tol}")
 
-    def shooting(self, game: AbstractGame, active=None) -> MultipleShooting:
-        return MultipleShooting(game, self.num_segments, self.steps_per_segment, active)
+    def shooting(
+        self, game: AbstractGame, active=None, jacobian: str = "forward"
+    ) -> MultipleShooting:
+        return MultipleShooting(
+            game, self.num_segments, self.steps_per_segment, active, jacobian
+        )
 
     def newton(self) -> ShootingNewton:
         # The residual test is `atol`; ShootingNewton does not use `rtol`.
@@ -143,7 +147,8 @@ def _initial_unknowns(game, options: SolverOptions, active, mesh, x0, t0, contro
 def _newton_round(game, options: SolverOptions, active, mesh, x0, t0, y, budget):
     """Up to `options.round_iterations` Newton iterations on every lane, or the lane's
     remaining `budget` where that is fewer (one compiled program)."""
-    shooting = options.shooting(game, active)
+    # on the active system the variational segment Jacobians are the faster ones
+    shooting = options.shooting(game, active, jacobian="variational")
 
     def lane(x, t, y_lane, b):
         sol = solve_shooting(
@@ -192,8 +197,10 @@ def _dense(game, options: SolverOptions, active, mesh, x0, t0, y):
     """The full system (all co-state entries) from a solution of the active one, and its
     states, co-states and controls at every RK4 step.
 
-    The entries left out of the active system depend on it but not it on them, so one
-    Newton step on the full system recovers them; a few more confirm the residual."""
+    The entries left out of the active system depend on it but not it on them, and
+    enter the full system affinely, so one Newton step on the full system recovers them;
+    a second one (plain, full steps: there is nothing to globalise this close to a root)
+    brings the whole residual to roundoff, which `_trajectory` then measures."""
     reduced = options.shooting(game, active)
     shooting = options.shooting(game)
 
@@ -203,10 +210,12 @@ def _dense(game, options: SolverOptions, active, mesh, x0, t0, y):
         costates0 = jnp.zeros(d - n, yb.costates0.dtype)
         costates0 = costates0.at[reduced._costate_index()].set(yb.costates0)
         nodes = reduced.expand(yb.nodes, jnp.zeros((yb.nodes.shape[0], d), yb.nodes.dtype))
-        sol = solve_shooting(
-            shooting, ShootingUnknowns(costates0, nodes), x0b, t0b, options.newton(), 3
-        )
-        zs, values, res = _trajectory(shooting, sol.value, x0b, t0b, save_steps=True)
+        def newton_step(_, y):
+            dy, _, _ = shooting.newton_correction(y, (x0b, t0b))
+            return jax.tree.map(lambda a, b: a + b, y, dy)
+
+        y_full = jax.lax.fori_loop(0, 2, newton_step, ShootingUnknowns(costates0, nodes))
+        zs, values, res = _trajectory(shooting, y_full, x0b, t0b, save_steps=True)
         # each segment's last point repeats the next segment's first; keep the final one
         z = jnp.concatenate([zs[:, :-1].reshape(-1, zs.shape[-1]), zs[-1, -1:]])
         x, lam = unpack(game, z)
@@ -247,34 +256,38 @@ def _put(tree, index, values):
 
 
 def _run_newton(game, options, active, mesh, x0, t0, y, slots, progress):
-    """Continuous batching: `slots` lanes per compiled round; a lane that converges,
-    diverges (non-finite residual) or uses up `max_iterations` leaves its slot, and the next
-    pending lane takes it. Returns the final unknowns and iteration counts of all lanes."""
+    """Continuous batching: at most `slots` lanes per compiled round; a lane that
+    converges, diverges (non-finite residual) or uses up `max_iterations` leaves its slot,
+    and the next pending lane takes it. Once the lanes left (running and pending) fit a
+    smaller bucket (`_bucket`: powers of two down to `MIN_SLOTS`), the round runs on that
+    many slots: an idle slot costs as much as a live one, and the last lanes of a tier,
+    or a small later tier, would otherwise run on the whole batch. Each bucket size is one
+    more compilation of the round (once per process). Returns the final unknowns and
+    iteration counts of all lanes."""
     total = x0.shape[0]
     y = jax.tree.map(np.array, y)
     iterations = np.zeros(total, dtype=np.int64)
     pending = list(range(total))[::-1]
-    slot_lane = np.full(slots, -1)
+    running: list[int] = []
     finished = 0
-    while pending or np.any(slot_lane >= 0):
-        for k in np.flatnonzero(slot_lane < 0):
-            if not pending:
-                break
-            slot_lane[k] = pending.pop()
-        live = np.flatnonzero(slot_lane >= 0)
+    while pending or running:
+        size = _round_up(_bucket(len(running) + len(pending), slots), mesh)
+        while len(running) < size and pending:
+            running.append(pending.pop())
+        ids = np.asarray(running)
         # idle slots recompute a live lane; their results are dropped
-        lanes = np.where(slot_lane >= 0, slot_lane, slot_lane[live[0]])
+        lanes = np.concatenate([ids, np.full(size - ids.size, ids[0])])
         y_new, stopped, steps = _newton_round(
             game, options, active, mesh, _place(mesh, x0[lanes]), _place(mesh, t0[lanes]),
             jax.tree.map(lambda a: _place(mesh, a[lanes]), y),
             _place(mesh, options.max_iterations - iterations[lanes]),
         )
         y_new, stopped, steps = jax.tree.map(np.asarray, (y_new, stopped, steps))
-        ids = slot_lane[live]
+        live = np.arange(ids.size)
         _put(y, ids, _take(y_new, live))
         iterations[ids] += steps[live]
         retire = stopped[live] | (iterations[ids] >= options.max_iterations)
-        slot_lane[live[retire]] = -1
+        running = ids[~retire].tolist()
         finished += int(np.sum(retire))
         if progress is not None:
             progress(finished, total)

@@ -426,6 +426,46 @@ def test_batch_size_does_not_change_results(far) -> None:
             np.testing.assert_array_equal(x, y, err_msg=field.name)
 
 
+@pytest.mark.parametrize("slots", [64, 48])
+def test_rounds_shrink_to_the_lanes_left_and_lose_no_lane(monkeypatch, slots) -> None:
+    """The continuous-batching scheduler (`_run_newton`), with the compiled round replaced
+    by a stand-in whose lane `k` needs `need[k]` iterations: every lane runs exactly
+    `min(need, max_iterations)` iterations and gets its own result back (none lost or
+    duplicated); a round never has more slots than `slots` and leaves slots idle only
+    when no lane is pending; the slot count only falls, to the bucket (power of two, at
+    least 16) of the lanes left once they fit one, down to 16 for the last few."""
+    from nash_jax import _solve
+
+    rng = np.random.default_rng(3)
+    total, max_it, per_round = 150, 40, 5
+    need = rng.integers(1, 60, size=total)  # some lanes never converge
+    sizes, done = [], set()
+
+    def round_stand_in(game, options, active, mesh, x0, t0, y, budget):
+        lane_need = np.asarray(x0)[:, 0].astype(int)
+        so_far = max_it - np.asarray(budget)
+        steps = np.minimum(np.minimum(per_round, lane_need - so_far), np.asarray(budget))
+        sizes.append(x0.shape[0])
+        ids = np.asarray(x0)[:, 1].astype(int)
+        assert np.unique(ids).size == min(x0.shape[0], total - len(done))
+        done.update(ids[(so_far + steps >= lane_need) | (so_far + steps >= max_it)].tolist())
+        y_new = nash_jax.ShootingUnknowns(np.asarray(y.costates0) + steps[:, None], y.nodes)
+        return y_new, so_far + steps >= lane_need, steps
+
+    monkeypatch.setattr(_solve, "_newton_round", round_stand_in)
+    options = nash_jax.SolverOptions(max_iterations=max_it, round_iterations=per_round)
+    x0 = np.stack([need, np.arange(total)], axis=1).astype(float)
+    y0 = nash_jax.ShootingUnknowns(np.zeros((total, 1)), np.arange(total, dtype=float)[:, None, None])
+    y, iterations = _solve._run_newton(None, options, None, None, x0, np.zeros(total), y0, slots, None)
+    want = np.minimum(need, max_it)
+    np.testing.assert_array_equal(iterations, want)
+    np.testing.assert_array_equal(y.costates0[:, 0], want)
+    np.testing.assert_array_equal(y.nodes[:, 0, 0], np.arange(total))  # each lane its own
+    assert sizes[0] == slots and max(sizes) == slots
+    assert all(a >= b for a, b in zip(sizes, sizes[1:])), sizes
+    assert sizes[-1] == 16 and set(sizes) - {slots} <= {32, 16}, sizes
+
+
 def test_no_converged_guess_gives_nan_not_a_value(one_iteration) -> None:
     """With one Newton iteration per guess the default game's state 0 cannot converge:
     converged is False, values are NaN, every guess is marked failed with NaN values after
@@ -496,6 +536,12 @@ def test_invalid_inputs_raise_naming_the_argument(game, kwargs, field) -> None:
     x0 = kwargs.pop("x0")
     with pytest.raises(ValueError, match=re.escape(f"`{field}`")):
         nash_jax.solve(game, x0, **kwargs)
+
+
+def test_unknown_segment_jacobian_method_raises_naming_it(game) -> None:
+    """`MultipleShooting(jacobian=...)` accepts "forward" and "variational" only."""
+    with pytest.raises(ValueError, match=re.escape("`jacobian`")):
+        nash_jax.MultipleShooting(game, 30, 10, jacobian="reverse")
 
 
 @pytest.mark.parametrize("guesses", [[], ()])
