@@ -91,8 +91,9 @@ MIN_SLOTS = 16
 def _bucket(lanes: int, batch_size: int | None) -> int:
     """Slots for `lanes` lanes: the next power of two (at least `MIN_SLOTS`), capped at
     `batch_size`. Small solves of different sizes (dataset shards, active-learning picks)
-    then share a few compiled programs instead of compiling one per size; the extra slots
-    recompute live lanes, whose results are dropped."""
+    then share a few compiled programs instead of compiling one per size; the Newton rounds
+    skip the extra slots (`_newton_round`), the other programs recompute live lanes there,
+    whose results are dropped."""
     slots = max(MIN_SLOTS, 1 << max(lanes - 1, 0).bit_length())
     return slots if batch_size is None else min(batch_size, slots)
 
@@ -142,11 +143,31 @@ def _initial_unknowns(game, options: SolverOptions, active, mesh, x0, t0, contro
     return _over_lanes(mesh, guess, x0, t0, controls)
 
 
+CHUNK = 16
+"""Lanes per chunk of a Newton round: a round runs only the chunks holding live lanes."""
+
+
+def _chunk(block: int) -> int:
+    """The chunk size for a device's block of `block` lanes: `CHUNK`, or the largest power
+    of two below it that divides `block`."""
+    c = CHUNK
+    while block % c:
+        c //= 2
+    return c
+
+
 @eqx.filter_jit
 @eqx.debug.assert_max_traces(max_traces=None)  # counts traces: see tests
-def _newton_round(game, options: SolverOptions, active, mesh, x0, t0, y, budget):
-    """Up to `options.round_iterations` Newton iterations on every lane, or the lane's
-    remaining `budget` where that is fewer (one compiled program)."""
+def _newton_round(game, options: SolverOptions, active, mesh, x0, t0, y, budget, live):
+    """Up to `options.round_iterations` Newton iterations on the first `live` lanes of
+    every device's block of lanes, or the lane's remaining `budget` where that is fewer
+    (one compiled program for any number of live lanes).
+
+    The block runs in chunks of `_chunk(block)` lanes, one vmapped Newton loop per chunk,
+    in a loop over the chunks that hold live lanes: a round costs its live lanes (rounded
+    up to a chunk), not its slots, and a chunk whose lanes are all done stops. Lanes past
+    `live` are returned unchanged, not stopped, with zero steps (the caller ignores them).
+    `live` has one entry per device (`(1,)` without a mesh)."""
     # on the active system the variational segment Jacobians are the faster ones
     shooting = options.shooting(game, active, jacobian="variational")
 
@@ -158,7 +179,24 @@ def _newton_round(game, options: SolverOptions, active, mesh, x0, t0, y, budget)
         diverged = sol.result == optx.RESULTS.nonlinear_divergence
         return sol.value, done | diverged, sol.stats["num_steps"]
 
-    return _over_lanes(mesh, lane, x0, t0, y, budget)
+    def block(x0, t0, y, budget, live):
+        size = x0.shape[0]
+        c = _chunk(size)
+        chunks = jax.tree.map(lambda a: a.reshape(size // c, c, *a.shape[1:]), (x0, t0, y, budget))
+        idle = (chunks[2], jnp.zeros((size // c, c), bool), jnp.zeros((size // c, c), jnp.int32))
+
+        def run_chunk(i, out):
+            result = jax.vmap(lane)(*jax.tree.map(lambda a: a[i], chunks))
+            return jax.tree.map(lambda o, r: o.at[i].set(r.astype(o.dtype)), out, result)
+
+        out = jax.lax.fori_loop(0, (live[0] + c - 1) // c, run_chunk, idle)
+        return jax.tree.map(lambda a: a.reshape(size, *a.shape[2:]), out)
+
+    if mesh is None:
+        return block(x0, t0, y, budget, live)
+    spec = PartitionSpec(LANE_AXIS)
+    mapped = jax.shard_map(block, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
+    return mapped(x0, t0, y, budget, live)
 
 
 def _trajectory(shooting: MultipleShooting, y: ShootingUnknowns, x0, t0, save_steps):
@@ -256,37 +294,39 @@ def _put(tree, index, values):
 
 
 def _run_newton(game, options, active, mesh, x0, t0, y, slots, progress):
-    """Continuous batching: at most `slots` lanes per compiled round; a lane that
-    converges, diverges (non-finite residual) or uses up `max_iterations` leaves its slot,
-    and the next pending lane takes it. Once the lanes left (running and pending) fit a
-    smaller bucket (`_bucket`: powers of two down to `MIN_SLOTS`), the round runs on that
-    many slots: an idle slot costs as much as a live one, and the last lanes of a tier,
-    or a small later tier, would otherwise run on the whole batch. Each bucket size is one
-    more compilation of the round (once per process). Returns the final unknowns and
-    iteration counts of all lanes."""
+    """Continuous batching: `slots` lanes per compiled round; a lane that converges,
+    diverges (non-finite residual) or uses up `max_iterations` leaves its slot, and the
+    next pending lane takes it. The live lanes are packed at the front of every device's
+    block, so once fewer lanes are left than slots the round runs only their chunks
+    (`_newton_round`): an idle slot costs nothing, where a vmapped program would compute it
+    like a live one. Returns the final unknowns and iteration counts of all lanes."""
     total = x0.shape[0]
     y = jax.tree.map(np.array, y)
     iterations = np.zeros(total, dtype=np.int64)
     pending = list(range(total))[::-1]
     running: list[int] = []
+    devices = 1 if mesh is None else mesh.size
+    per_device = slots // devices
     finished = 0
     while pending or running:
-        size = _round_up(_bucket(len(running) + len(pending), slots), mesh)
-        while len(running) < size and pending:
+        while len(running) < slots and pending:
             running.append(pending.pop())
         ids = np.asarray(running)
-        # idle slots recompute a live lane; their results are dropped
-        lanes = np.concatenate([ids, np.full(size - ids.size, ids[0])])
+        # running lane k goes to device k % devices, at position k // devices of its block
+        k = np.arange(ids.size)
+        slot = (k % devices) * per_device + k // devices
+        lanes = np.full(slots, ids[0])  # slots past `live` are not computed
+        lanes[slot] = ids
+        live = np.bincount(k % devices, minlength=devices).astype(np.int32)
         y_new, stopped, steps = _newton_round(
             game, options, active, mesh, _place(mesh, x0[lanes]), _place(mesh, t0[lanes]),
             jax.tree.map(lambda a: _place(mesh, a[lanes]), y),
-            _place(mesh, options.max_iterations - iterations[lanes]),
+            _place(mesh, options.max_iterations - iterations[lanes]), _place(mesh, live),
         )
         y_new, stopped, steps = jax.tree.map(np.asarray, (y_new, stopped, steps))
-        live = np.arange(ids.size)
-        _put(y, ids, _take(y_new, live))
-        iterations[ids] += steps[live]
-        retire = stopped[live] | (iterations[ids] >= options.max_iterations)
+        _put(y, ids, _take(y_new, slot))
+        iterations[ids] += steps[slot]
+        retire = stopped[slot] | (iterations[ids] >= options.max_iterations)
         running = ids[~retire].tolist()
         finished += int(np.sum(retire))
         if progress is not None:
@@ -367,7 +407,8 @@ def solve(
     - `batch_size`: lanes (state x guess pairs) per compiled Newton round; `None` for all
       lanes at once. Lanes are continuously batched: every `round_iterations` iterations,
       lanes that converged or used up `max_iterations` leave and pending lanes take their
-      slots, so a batch costs the sum of its lanes' iterations, not the slowest lane's.
+      slots, so a batch costs the sum of its lanes' iterations (in rounds, and in chunks
+      of 16 lanes: slots without a live lane are not computed), not the slowest lane's.
       With several local devices (`jax.local_devices()`) every batch is split over them
       along the lane axis (`jax.sharding`, `lane_mesh`), and the lane count of a batch is
       rounded up to a multiple of the device count; with one device nothing changes.

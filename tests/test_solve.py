@@ -427,30 +427,34 @@ def test_batch_size_does_not_change_results(far) -> None:
 
 
 @pytest.mark.parametrize("slots", [64, 48])
-def test_rounds_shrink_to_the_lanes_left_and_lose_no_lane(monkeypatch, slots) -> None:
+def test_rounds_run_only_the_live_lanes_and_lose_no_lane(monkeypatch, slots) -> None:
     """The continuous-batching scheduler (`_run_newton`), with the compiled round replaced
-    by a stand-in whose lane `k` needs `need[k]` iterations: every lane runs exactly
+    by a stand-in whose lane `k` needs `need[k]` iterations and which, like the real one,
+    computes only the first `live` lanes: every lane runs exactly
     `min(need, max_iterations)` iterations and gets its own result back (none lost or
-    duplicated); a round never has more slots than `slots` and leaves slots idle only
-    when no lane is pending; the slot count only falls, to the bucket (power of two, at
-    least 16) of the lanes left once they fit one, down to 16 for the last few."""
+    duplicated); the live lanes are the first `live` slots, every one a distinct lane, and
+    `live` is all slots while lanes are pending, then the lanes left."""
     from nash_jax import _solve
 
     rng = np.random.default_rng(3)
     total, max_it, per_round = 150, 40, 5
     need = rng.integers(1, 60, size=total)  # some lanes never converge
-    sizes, done = [], set()
+    lives, done = [], set()
 
-    def round_stand_in(game, options, active, mesh, x0, t0, y, budget):
+    def round_stand_in(game, options, active, mesh, x0, t0, y, budget, live):
+        assert x0.shape[0] == slots and np.asarray(live).shape == (1,)
+        n = int(np.asarray(live)[0])
+        lives.append(n)
+        ids = np.asarray(x0)[:n, 1].astype(int)
+        assert np.unique(ids).size == n == min(slots, total - len(done))
         lane_need = np.asarray(x0)[:, 0].astype(int)
         so_far = max_it - np.asarray(budget)
         steps = np.minimum(np.minimum(per_round, lane_need - so_far), np.asarray(budget))
-        sizes.append(x0.shape[0])
-        ids = np.asarray(x0)[:, 1].astype(int)
-        assert np.unique(ids).size == min(x0.shape[0], total - len(done))
-        done.update(ids[(so_far + steps >= lane_need) | (so_far + steps >= max_it)].tolist())
+        steps[n:] = 0  # not computed
+        stopped = (so_far + steps >= lane_need) & (np.arange(slots) < n)
+        done.update(ids[(stopped | (so_far + steps >= max_it))[:n]].tolist())
         y_new = nash_jax.ShootingUnknowns(np.asarray(y.costates0) + steps[:, None], y.nodes)
-        return y_new, so_far + steps >= lane_need, steps
+        return y_new, stopped, steps
 
     monkeypatch.setattr(_solve, "_newton_round", round_stand_in)
     options = nash_jax.SolverOptions(max_iterations=max_it, round_iterations=per_round)
@@ -461,9 +465,8 @@ def test_rounds_shrink_to_the_lanes_left_and_lose_no_lane(monkeypatch, slots) ->
     np.testing.assert_array_equal(iterations, want)
     np.testing.assert_array_equal(y.costates0[:, 0], want)
     np.testing.assert_array_equal(y.nodes[:, 0, 0], np.arange(total))  # each lane its own
-    assert sizes[0] == slots and max(sizes) == slots
-    assert all(a >= b for a, b in zip(sizes, sizes[1:])), sizes
-    assert sizes[-1] == 16 and set(sizes) - {slots} <= {32, 16}, sizes
+    assert lives[0] == slots and lives[-1] < slots
+    assert all(a >= b for a, b in zip(lives, lives[1:]) if b < slots), lives
 
 
 def test_no_converged_guess_gives_nan_not_a_value(one_iteration) -> None:
