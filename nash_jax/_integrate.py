@@ -158,9 +158,9 @@ class _VariationalField(eqx.Module):
     equation: on `(w, J)`, `(F(w), dF/dw(w) J)`. RK4 on this augmented system gives the
     exact Jacobian of the RK4 flow of `F` (explicit Runge--Kutta methods commute with
     linearisation), with the field's Jacobian taken once per stage by forward mode from
-    unit tangents and applied to `J` as a small dense product: 2.2x cheaper than
-    `jax.jacfwd` through the whole flow, whose tangents are dense (512 lanes x 30
-    segments on the 2-core CPU: 0.26 against 0.56 s)."""
+    unit tangents and applied to `J` as a small dense product. Against `jax.jacfwd`
+    through the whole flow (dense tangents) it is 2x faster or 3.5x slower depending on
+    how XLA fuses the field (`benchmarks/newton_round.py`, docs/SOLVER.md)."""
 
     field: _Field
 

@@ -44,9 +44,10 @@ class MultipleShooting(eqx.Module):
     Jacobian, to roundoff. `"forward"`: `jax.jacfwd` through the flow. `"variational"`:
     RK4 on the variational equation (`segment_flow_and_jacobian`). Which is faster depends
     on how XLA fuses the field: on the 2-core CPU, for the intersection game's 8 active
-    components the variational one took 0.19-0.27 s against 0.47-0.51 s (512 lanes x 30
-    segments), for its 12 full components 0.52-0.58 s against 0.15-0.17 s (128 lanes);
-    `solve` uses it for the Newton iterations on the active system.
+    components the variational one took 0.27 s against 0.54 s (512 lanes x 30 segments),
+    for its 12 full components 0.56 s against 0.16 s (128 lanes;
+    `benchmarks/newton_round.py`); `solve` uses it for the Newton iterations on the
+    active system.
     """
 
     game: AbstractGame

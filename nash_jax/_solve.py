@@ -182,8 +182,11 @@ def _newton_round(game, options: SolverOptions, active, mesh, x0, t0, y, budget,
     def block(x0, t0, y, budget, live):
         size = x0.shape[0]
         c = _chunk(size)
-        chunks = jax.tree.map(lambda a: a.reshape(size // c, c, *a.shape[1:]), (x0, t0, y, budget))
-        idle = (chunks[2], jnp.zeros((size // c, c), bool), jnp.zeros((size // c, c), jnp.int32))
+        chunks = jax.tree.map(
+            lambda a: a.reshape(size // c, c, *a.shape[1:]), (x0, t0, y, budget)
+        )
+        shape = (size // c, c)
+        idle = (chunks[2], jnp.zeros(shape, bool), jnp.zeros(shape, jnp.int32))
 
         def run_chunk(i, out):
             result = jax.vmap(lane)(*jax.tree.map(lambda a: a[i], chunks))
@@ -248,6 +251,7 @@ def _dense(game, options: SolverOptions, active, mesh, x0, t0, y):
         costates0 = jnp.zeros(d - n, yb.costates0.dtype)
         costates0 = costates0.at[reduced._costate_index()].set(yb.costates0)
         nodes = reduced.expand(yb.nodes, jnp.zeros((yb.nodes.shape[0], d), yb.nodes.dtype))
+
         def newton_step(_, y):
             dy, _, _ = shooting.newton_correction(y, (x0b, t0b))
             return jax.tree.map(lambda a, b: a + b, y, dy)
