@@ -22,13 +22,13 @@ import argparse
 import os
 from pathlib import Path
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 import nash_jax  # first: it sets XLA flags before JAX starts its backend
 from nash_jax._solve import SolverOptions, _initial_unknowns, _newton_round
+from nash_jax._x64 import float64_game
 from nash_jax._shooting import ShootingUnknowns
 
 import _results  # noqa: E402  (benchmarks/_results.py)
@@ -85,8 +85,7 @@ def iteration_parts(game, options, active, lanes, repeats, rng) -> dict:
 
 
 def rounds(game, options, active, slots, lives, repeats) -> list[dict]:
-    # as `solve` hands the game to its programs: float leaves as float64 arrays
-    game = jax.tree.map(lambda a: jnp.asarray(a, jnp.float64) if eqx.is_inexact_array(a) else a, game)
+    game = float64_game(game)  # as `solve` hands the game to its programs
     x0 = jnp.asarray(nash_jax.latin_hypercube(game, slots, seed=5))
     t0 = jnp.zeros(slots)
     u = jnp.tile(jnp.asarray([[5.0, -5.0]]), (slots, 1))

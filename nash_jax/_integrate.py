@@ -153,6 +153,12 @@ def segment_flow(
     return integrate_fixed(term, RK4(), z0, 0.0, duration, steps, args=game)
 
 
+def rows_times(a, B):
+    """`a @ B` over the last axis of `a` as an elementwise product and sum (tiny batched
+    matmuls are slow on CPU under vmap)."""
+    return jnp.sum(a[..., :, None] * B, axis=-2)
+
+
 class _VariationalField(eqx.Module):
     """The BVP vector field on `active` components together with its variational
     equation: on `(w, J)`, `(F(w), dF/dw(w) J)`. RK4 on this augmented system gives the
@@ -167,8 +173,7 @@ class _VariationalField(eqx.Module):
     def __call__(self, t, y, game):
         w, J = y
         A, dw = jax.jacfwd(lambda v: (self.field(t, v, game),) * 2, has_aux=True)(w)
-        # a broadcast sum, not `@`: batched tiny matmuls are slow on CPU under vmap
-        return dw, jnp.sum(A[:, :, None] * J[None, :, :], axis=1)
+        return dw, rows_times(A, J)
 
 
 def segment_flow_and_jacobian(

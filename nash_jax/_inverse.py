@@ -12,6 +12,7 @@ from jaxtyping import Array, ArrayLike, Float
 
 from ._differentiable import DifferentiableEquilibrium, differentiable_equilibrium
 from ._game import AbstractGame
+from ._x64 import float64_game
 from ._solve import SolverOptions, solve
 from ._x64 import enable_x64
 
@@ -234,9 +235,7 @@ def fit_game(
         )
     if not (isinstance(x0_scale, (int, float)) and x0_scale > 0):
         raise ValueError(f"fit_game: `x0_scale` must be > 0, got {x0_scale!r}")
-    game = jax.tree.map(
-        lambda a: jnp.asarray(a, jnp.float64) if eqx.is_inexact_array(a) else a, game
-    )
+    game = float64_game(game)
     mask = _free_mask(game, free, fit_initial_states)
     free_part, rest = eqx.partition(game, mask)
     if log_parameters:

@@ -16,7 +16,7 @@ from ._guesses import constant_control_guess
 from ._integrate import segment_trajectory, unpack
 from ._pmp import active_components, equilibrium_controls
 from ._shooting import MultipleShooting, ShootingNewton, ShootingUnknowns, solve_shooting
-from ._x64 import enable_x64
+from ._x64 import enable_x64, float64_game
 
 
 class SolverOptions(eqx.Module):
@@ -428,9 +428,7 @@ def solve(
     ):
         raise ValueError(f"solve: `batch_size` must be None or an integer >= 1, got {batch_size!r}")
     x0, t0, tiers = _check_inputs(game, x0, t0, guesses)
-    game = jax.tree.map(
-        lambda a: jnp.asarray(a, dtype=jnp.float64) if eqx.is_inexact_array(a) else a, game
-    )
+    game = float64_game(game)
     guesses = np.concatenate(tiers)
     N, G = x0.shape[0], guesses.shape[0]
     # lanes: state-major, guess-minor

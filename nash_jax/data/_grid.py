@@ -18,7 +18,7 @@ from .._equilibria import Equilibria
 from .._game import AbstractGame
 from .._integrate import pack, unpack
 from .._pmp import equilibrium_controls, pmp_vector_field
-from .._x64 import enable_x64
+from .._x64 import enable_x64, float64_game
 
 GRID_ATOL = 1e-9
 """A requested time counts as a grid point when it is within this many seconds of one."""
@@ -79,12 +79,6 @@ def _terminal(game, x):
     return jax.vmap(game.terminal_loss)(x)
 
 
-def _float64_game(game):
-    return jax.tree.map(
-        lambda a: jnp.asarray(a, dtype=jnp.float64) if eqx.is_inexact_array(a) else a, game
-    )
-
-
 def cost_to_go(eq: Equilibria, game: AbstractGame) -> np.ndarray:
     """Each player's cost-to-go `V_i(t_k) = int_{t_k}^T l_i dt + g_i(x(T))` at every grid
     point of every returned trajectory.
@@ -102,7 +96,7 @@ def cost_to_go(eq: Equilibria, game: AbstractGame) -> np.ndarray:
     **Returns:** a float64 array `(N, K, P)`.
     """
     enable_x64()
-    game = _float64_game(game)
+    game = float64_game(game)
     ts = np.asarray(eq.ts, dtype=float)
     N, K = ts.shape
     states = np.asarray(eq.states, dtype=float)

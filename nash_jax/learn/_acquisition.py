@@ -39,7 +39,7 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from .._game import AbstractGame
-from .._integrate import RK4, integrate_fixed
+from .._integrate import RK4, integrate_fixed, rows_times
 from .._pmp import costate_dynamics, equilibrium_controls
 from ._structured_costate import structured_costate
 
@@ -93,12 +93,6 @@ class _Forward(eqx.Module):
         return game.dynamics(x, equilibrium_controls(game, x, lam))
 
 
-def _rows_times(a, B):
-    """`a @ B` over the last axis of `a` as an elementwise product and sum (tiny batched
-    matmuls are slow on CPU under vmap)."""
-    return jnp.sum(a[..., :, None] * B, axis=-2)
-
-
 def _affine_costate_field(game, x, u):
     """The co-state equation at `(x, u)` as the affine map `lambda -> lambda M + b` on the
     `(P, n)` co-states.
@@ -129,9 +123,9 @@ def _rk4_affine_step(start, middle, end, h):
     eye = jnp.eye(m1.shape[-1], dtype=m1.dtype)
     # stage k_j = lambda P_j + q_j
     p1, q1 = m1, b1
-    p2, q2 = _rows_times(eye + 0.5 * h * p1, mm), _rows_times(0.5 * h * q1, mm) + bm
-    p3, q3 = _rows_times(eye + 0.5 * h * p2, mm), _rows_times(0.5 * h * q2, mm) + bm
-    p4, q4 = _rows_times(eye + h * p3, m4), _rows_times(h * q3, m4) + b4
+    p2, q2 = rows_times(eye + 0.5 * h * p1, mm), rows_times(0.5 * h * q1, mm) + bm
+    p3, q3 = rows_times(eye + 0.5 * h * p2, mm), rows_times(0.5 * h * q2, mm) + bm
+    p4, q4 = rows_times(eye + h * p3, m4), rows_times(h * q3, m4) + b4
     phi = eye + h / 6 * (p1 + 2 * p2 + 2 * p3 + p4)
     return phi, h / 6 * (q1 + 2 * q2 + 2 * q3 + q4)
 
@@ -177,7 +171,7 @@ def compliance_score(
     )
 
     def back(lam, step):
-        lam = _rows_times(lam, step[0]) + step[1]
+        lam = rows_times(lam, step[0]) + step[1]
         return lam, lam
 
     _, lam_back = jax.lax.scan(back, lam_hat[-1], (phi, c), reverse=True)
