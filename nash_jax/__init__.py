@@ -8,11 +8,21 @@ autodiff-derived vector fields about 8x slower (jax-ml/jax#37465, and a wrong-re
 in that path, jax-ml/jax#39103). Importing nash_jax before JAX starts its CPU backend adds
 `--xla_cpu_experimental_ynn_fusion_type=` to `XLA_FLAGS` to turn that fusion off; set
 `NASH_JAX_KEEP_XLA_FLAGS=1` to leave `XLA_FLAGS` alone.
+
+CPU devices: XLA:CPU runs the solver's small per-lane arithmetic on one thread per
+device, so importing nash_jax before JAX starts its CPU backend asks for one CPU device
+per usable core (`jax_num_cpu_devices`), and `solve` shards its lanes over them. Set
+`NASH_JAX_CPU_DEVICES=N` to choose the count (`1`: one device, as plain JAX); a count
+the user already set (`jax_num_cpu_devices`, or `--xla_force_host_platform_device_count`
+in `XLA_FLAGS`) is left alone. Results depend on the count only through roundoff
+(docs/SOLVER.md).
 """
 
-from ._xla_flags import disable_ynn_fusion as _disable_ynn_fusion
+from ._cpu_backend import disable_ynn_fusion as _disable_ynn_fusion
+from ._cpu_backend import split_cpu_into_devices as _split_cpu_into_devices
 
 _disable_ynn_fusion()
+_split_cpu_into_devices()
 
 from ._equilibria import Equilibria as Equilibria
 from ._game import AbstractGame as AbstractGame

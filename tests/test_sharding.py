@@ -1,10 +1,9 @@
 """`nash_jax.solve` over several local devices (`jax.sharding`, docs/SOLVER.md) and the
 shard assignment of a multi-process `generate_dataset`.
 
-The sharded solve runs in a subprocess whose CPU is split into two XLA host devices
-(`XLA_FLAGS=--xla_force_host_platform_device_count=2`; nash_jax appends its own flag at
-import), while this process solves the same states on its single device. Small solver
-options keep the two compilations short.
+The solves run in two subprocesses, one whose CPU is one device and one whose CPU is split
+into two (`NASH_JAX_CPU_DEVICES`, which nash_jax reads at import). Small solver options
+keep the two compilations short.
 """
 
 import json
@@ -19,6 +18,7 @@ import pytest
 
 import nash_jax
 from nash_jax import _solve
+from nash_jax._cpu_backend import cpu_device_count
 from nash_jax.data import shard_owner
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -52,6 +52,14 @@ print(json.dumps({"local_devices": len(jax.local_devices()), "mesh": None if mes
 """
 
 
+def _solve_in_child(devices: int, spec: str, out: Path) -> subprocess.Popen:
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "NASH_JAX_CPU_DEVICES": str(devices)}
+    return subprocess.Popen(
+        [sys.executable, "-c", SCRIPT, spec, str(out)], cwd=ROOT, env=env,
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+
+
 def test_two_devices_give_the_one_device_results(tmp_path) -> None:
     """Each lane's arithmetic is the same on either device; only the vectorised width of
     a batch changes (2 lanes per device against 3 on one), which moves roundoff: the
@@ -59,61 +67,67 @@ def test_two_devices_give_the_one_device_results(tmp_path) -> None:
     test_batch_size_does_not_change_results` (measured: 3e-12 absolute on values ~1e3).
     A guess that did not converge is compared by its flags and iteration count only: its
     final residual is wherever a failing Newton iteration stopped, which amplifies the
-    roundoff (measured: 2e-3 on a residual of 258)."""
+    roundoff (measured: 2e-3 on a residual of 258). One process per device count
+    (`NASH_JAX_CPU_DEVICES`, read at import): one device is not sharded at all."""
     options = {**OPTIONS, "backtracking": list(OPTIONS["backtracking"])}
     spec = json.dumps({"x0": STATES.tolist(), "t0": T0.tolist(), "options": options, "batch": BATCH})
-    out = tmp_path / "two.npz"
-    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
-    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2").strip()
-    child = subprocess.Popen(
-        [sys.executable, "-c", SCRIPT, spec, str(out)], cwd=ROOT, env=env,
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-    )  # fmt: skip
+    children = {n: _solve_in_child(n, spec, tmp_path / f"{n}.npz") for n in (1, 2)}
+    reports = {}
     try:
-        with jax.default_device(jax.devices("cpu")[0]):
-            one = jax.tree.map(
-                np.asarray,
-                nash_jax.solve(nash_jax.intersection(), STATES, T0,
-                               options=nash_jax.SolverOptions(**OPTIONS), batch_size=BATCH),
-            )  # fmt: skip
-        stdout, stderr = child.communicate(timeout=600)
+        for n, child in children.items():
+            stdout, stderr = child.communicate(timeout=600)
+            assert child.returncode == 0, stderr[-3000:]
+            reports[n] = json.loads(stdout.strip().splitlines()[-1])
     finally:
-        if child.poll() is None:
-            child.kill()
-    assert child.returncode == 0, stderr[-3000:]
-    report = json.loads(stdout.strip().splitlines()[-1])
-    assert report == {"local_devices": 2, "mesh": 2, "round_devices": [2]}, report
-    assert one.converged.all()
-    with np.load(out) as two:
-        np.testing.assert_array_equal(two["guess_converged"], one.guess_converged)
-        for name in one.__dataclass_fields__:
-            a, b = getattr(one, name), two[name]
+        for child in children.values():
+            if child.poll() is None:
+                child.kill()
+    assert reports[1] == {"local_devices": 1, "mesh": None, "round_devices": [1]}, reports
+    assert reports[2] == {"local_devices": 2, "mesh": 2, "round_devices": [2]}, reports
+    with np.load(tmp_path / "1.npz") as one, np.load(tmp_path / "2.npz") as two:
+        assert one["converged"].all()
+        np.testing.assert_array_equal(two["guess_converged"], one["guess_converged"])
+        for name in one.files:
+            a, b = one[name], two[name]
             assert a.shape == b.shape and a.dtype == b.dtype, name
             if name == "guess_residual":
-                a, b = a[one.guess_converged], b[one.guess_converged]
+                a, b = a[one["guess_converged"]], b[one["guess_converged"]]
             if a.dtype == np.float64:
                 np.testing.assert_allclose(b, a, rtol=1e-12, atol=1e-11, err_msg=name)
             else:
                 np.testing.assert_array_equal(b, a, err_msg=name)
 
 
-def test_one_device_is_not_sharded() -> None:
-    if len(jax.local_devices()) != 1:
-        pytest.skip("this process has several local devices")
-    assert _solve.lane_mesh() is None
-    assert _solve._round_up(7, None) == 7
+def test_cpu_device_count_is_one_per_core_unless_chosen() -> None:
+    assert cpu_device_count({}, usable_cores=2) == 2
+    assert cpu_device_count({}, usable_cores=1) == 1
+    assert cpu_device_count({"NASH_JAX_CPU_DEVICES": "3"}, usable_cores=2) == 3
+    # a count the user gave XLA is left alone
+    flags = {"XLA_FLAGS": "--xla_force_host_platform_device_count=4"}
+    assert cpu_device_count(flags, usable_cores=2) is None
+    for bad in ("0", "-1", "two", ""):
+        with pytest.raises(ValueError, match="NASH_JAX_CPU_DEVICES"):
+            cpu_device_count({"NASH_JAX_CPU_DEVICES": bad}, usable_cores=2)
+
+
+def test_this_process_has_one_cpu_device_per_usable_core() -> None:
+    """pytest imports nash_jax before JAX starts (conftest-free: the test modules import it
+    first), so the default applies here unless the environment chose a count."""
+    expected = cpu_device_count()
+    if expected is None:
+        pytest.skip("XLA_FLAGS chose the CPU device count")
+    assert len(jax.devices("cpu")) == expected
+    mesh = _solve.lane_mesh()
+    assert (mesh is None) == (expected == 1)
 
 
 def test_lane_counts_round_up_to_the_device_count() -> None:
-    mesh = _solve.lane_mesh()
-    if mesh is None:  # build a 2-device mesh shape without devices: only `size` is used
+    assert _solve._round_up(7, None) == 7
 
-        class Two:
-            size = 2
+    class Two:  # a 2-device mesh's shape without devices: only `size` is used
+        size = 2
 
-        mesh = Two()
-    n = mesh.size
-    assert [_solve._round_up(k, mesh) for k in (1, n, n + 1)] == [n, n, 2 * n]
+    assert [_solve._round_up(k, Two()) for k in (1, 2, 3)] == [2, 2, 4]
 
 
 def test_shard_owner_assigns_round_robin() -> None:
