@@ -10,6 +10,7 @@ import optimistix as optx
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from jaxtyping import Array, ArrayLike, Float
 
+from ._devices import DEVICE_AXIS, device_mesh, map_over_devices
 from ._equilibria import Equilibria
 from ._game import AbstractGame
 from ._guesses import constant_control_guess
@@ -68,22 +69,6 @@ class SolverOptions(eqx.Module):
         )
 
 
-LANE_AXIS = "lanes"
-"""Name of the mesh axis `solve` shards its lanes over."""
-
-
-def lane_mesh() -> Mesh | None:
-    """The 1-D mesh over `jax.local_devices()` that `solve` shards its lane batches over
-    (axis `LANE_AXIS`), or `None` with a single local device (then nothing is sharded).
-
-    Under `jax.distributed` these are the calling process's own devices: every process
-    solves its own states."""
-    devices = jax.local_devices()
-    if len(devices) == 1:
-        return None
-    return Mesh(np.asarray(devices), (LANE_AXIS,))
-
-
 MIN_SLOTS = 16
 """Smallest lane batch `solve` compiles for."""
 
@@ -104,28 +89,11 @@ def _round_up(size: int, mesh: Mesh | None) -> int:
     return -(-size // count) * count
 
 
-def _over_lanes(mesh: Mesh | None, lane: Callable, *args):
-    """`jax.vmap(lane)(*args)` over the leading (lane) axis. With a mesh, each device maps
-    its own block of lanes (`jax.shard_map`), so no lane's arithmetic involves another
-    device and a device's Newton loop stops when its own lanes are done.
-
-    `check_vma=False`: every output varies over the lane axis (out_specs says so), and the
-    scans of the RK4 and Newton loops mix per-lane values with closed-over game
-    parameters, which the varying-axes type check would otherwise reject."""
-    if mesh is None:
-        return jax.vmap(lane)(*args)
-    spec = PartitionSpec(LANE_AXIS)
-    mapped = jax.shard_map(
-        jax.vmap(lane), mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False
-    )
-    return mapped(*args)
-
-
 def _place(mesh: Mesh | None, a):
     """A host array of lanes, on the devices: split over the mesh's lane axis."""
     if mesh is None:
         return jnp.asarray(a)
-    return jax.device_put(a, NamedSharding(mesh, PartitionSpec(LANE_AXIS)))
+    return jax.device_put(a, NamedSharding(mesh, PartitionSpec(DEVICE_AXIS)))
 
 
 @eqx.filter_jit
@@ -140,7 +108,7 @@ def _initial_unknowns(game, options: SolverOptions, active, mesh, x0, t0, contro
             y.costates0[shooting._costate_index()], shooting.reduce(y.nodes)
         )
 
-    return _over_lanes(mesh, guess, x0, t0, controls)
+    return map_over_devices(mesh, guess, x0, t0, controls)
 
 
 CHUNK = 16
@@ -197,7 +165,7 @@ def _newton_round(game, options: SolverOptions, active, mesh, x0, t0, y, budget,
 
     if mesh is None:
         return block(x0, t0, y, budget, live)
-    spec = PartitionSpec(LANE_AXIS)
+    spec = PartitionSpec(DEVICE_AXIS)
     mapped = jax.shard_map(block, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
     return mapped(x0, t0, y, budget, live)
 
@@ -229,7 +197,7 @@ def _evaluate(game, options: SolverOptions, active, mesh, x0, t0, y):
         _, values, residual = _trajectory(shooting, y_lane, x, t, save_steps=False)
         return values, residual
 
-    return _over_lanes(mesh, lane, x0, t0, y)
+    return map_over_devices(mesh, lane, x0, t0, y)
 
 
 @eqx.filter_jit
@@ -265,7 +233,7 @@ def _dense(game, options: SolverOptions, active, mesh, x0, t0, y):
         ts = jnp.linspace(t0b, game.horizon, z.shape[0])
         return ts, x, lam, u, values, res
 
-    return _over_lanes(mesh, lane, x0, t0, y)
+    return map_over_devices(mesh, lane, x0, t0, y)
 
 
 def _map_batches(fn, size, mesh, *arrays):
@@ -414,7 +382,7 @@ def solve(
       slots, so a batch costs the sum of its lanes' iterations (in rounds, and in chunks
       of 16 lanes: slots without a live lane are not computed), not the slowest lane's.
       With several local devices (`jax.local_devices()`) every batch is split over them
-      along the lane axis (`jax.sharding`, `lane_mesh`), and the lane count of a batch is
+      along the lane axis (`jax.sharding`, `nash_jax._devices.device_mesh`), and the lane count of a batch is
       rounded up to a multiple of the device count; with one device nothing changes.
     - `progress`: optional callback `progress(lanes_done, lanes_total)` after each round.
 
@@ -437,7 +405,7 @@ def solve(
     lane_u = np.tile(guesses, (N, 1))
     # slots: enough for the first tier; later (smaller) tiers queue through them
     slots = _bucket(N * tiers[0].shape[0], batch_size)
-    mesh = lane_mesh()
+    mesh = device_mesh()
     slots = _round_up(slots, mesh)  # every device gets as many lanes
     active = active_components(game)
     y = None

@@ -19,6 +19,7 @@ import pytest
 import nash_jax
 from nash_jax import _solve
 from nash_jax._cpu_backend import cpu_device_count
+from nash_jax._devices import device_mesh, map_over_devices
 from nash_jax.data import shard_owner
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -32,6 +33,7 @@ import json, sys
 import jax, numpy as np
 import nash_jax
 from nash_jax import _solve
+from nash_jax._devices import device_mesh
 
 devices = []
 real = _solve._newton_round
@@ -46,7 +48,7 @@ eq = nash_jax.solve(
     options=nash_jax.SolverOptions(**spec["options"]), batch_size=spec["batch"],
 )
 np.savez(sys.argv[2], **{k: np.asarray(getattr(eq, k)) for k in eq.__dataclass_fields__})
-mesh = _solve.lane_mesh()
+mesh = device_mesh()
 print(json.dumps({"local_devices": len(jax.local_devices()), "mesh": None if mesh is None else mesh.size,
                   "round_devices": sorted(set(devices))}))
 """
@@ -111,13 +113,13 @@ def test_cpu_device_count_is_one_per_core_unless_chosen() -> None:
 
 
 def test_this_process_has_one_cpu_device_per_usable_core() -> None:
-    """pytest imports nash_jax before JAX starts (conftest-free: the test modules import it
-    first), so the default applies here unless the environment chose a count."""
+    """The test modules import nash_jax before anything starts JAX's backend, so nash_jax's
+    default applies in this process unless the environment chose a count."""
     expected = cpu_device_count()
     if expected is None:
         pytest.skip("XLA_FLAGS chose the CPU device count")
     assert len(jax.devices("cpu")) == expected
-    mesh = _solve.lane_mesh()
+    mesh = device_mesh()
     assert (mesh is None) == (expected == 1)
 
 
@@ -138,3 +140,32 @@ def test_shard_owner_assigns_round_robin() -> None:
         shard_owner(0, 0)
     with pytest.raises(ValueError, match="index"):
         shard_owner(-1, 2)
+
+
+def test_map_over_devices_equals_vmap_and_needs_whole_blocks() -> None:
+    mesh = device_mesh()
+    if mesh is None:
+        pytest.skip("one local device: nothing to split")
+    n = mesh.size
+    items = {"a": np.arange(2.0 * n * 3).reshape(2 * n, 3), "k": np.arange(2 * n)}
+    shared = np.array([1.0, -2.0, 0.5])
+
+    def fn(item, w):
+        return item["a"] @ w + item["k"]
+
+    out = jax.jit(lambda i, w: map_over_devices(mesh, fn, i, shared=(w,)))(items, shared)
+    np.testing.assert_array_equal(out, jax.vmap(fn, (0, None))(items, shared))
+    assert len(out.sharding.device_set) == n
+    with pytest.raises(ValueError, match="multiple of the"):
+        map_over_devices(mesh, fn, {"a": items["a"][:1], "k": items["k"][:1]}, shared=(shared,))
+
+
+def test_training_runs_split_over_the_devices_only_when_there_are_enough() -> None:
+    from nash_jax.learn._train import _run_mesh
+
+    mesh = device_mesh()
+    assert _run_mesh(1) is None
+    if mesh is None:
+        assert _run_mesh(20) is None
+    else:
+        assert _run_mesh(mesh.size - 1) is None and _run_mesh(mesh.size) == mesh == _run_mesh(20)

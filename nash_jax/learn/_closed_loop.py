@@ -5,7 +5,8 @@
 Every player acts on the same model's current co-state at each step and holds its control
 for `dt` (zero-order hold). The dynamics `d_i' = v_i`, `v_i' = u_i` are integrated exactly
 over a step (`d += v dt + u dt^2 / 2`, `v += u dt`). One compiled `lax.scan` over the steps,
-`vmap`ped over initial states and over a stack of models.
+`vmap`ped over initial states and over a stack of models, the states split over the local
+devices (one per CPU core by default; see the package docstring).
 """
 
 import equinox as eqx
@@ -14,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
 
+from .._devices import device_mesh, map_over_devices
 from .._game import AbstractGame
 from ._models import AbstractPolicyModel, model_count, stack_models
 from ._normalisation import DTYPE
@@ -59,10 +61,16 @@ def _rollouts(models, game, x0, t0, dt, n_steps: int):
         _, (xs, us) = jax.lax.scan(step, x, times[:-1])
         return jnp.concatenate([x[None], xs]), us
 
-    def per_model(model):
-        return jax.vmap(lambda x: one(model, x))(x0)
+    def per_state(x, models):
+        return eqx.filter_vmap(lambda model: one(model, x))(models)
 
-    states, controls = eqx.filter_vmap(per_model)(models)
+    # the states split over the local devices (padded with copies of the last one)
+    mesh = device_mesh()
+    n = x0.shape[0]
+    pad = 0 if mesh is None else -n % mesh.size
+    xs = jnp.concatenate([x0, jnp.repeat(x0[-1:], pad, axis=0)]) if pad else x0
+    states, controls = map_over_devices(mesh, per_state, xs, shared=(models,))
+    states, controls = (jnp.swapaxes(a[:n], 0, 1) for a in (states, controls))  # (M, N, ...)
     d = states[..., pos]  # (M, N, K, P)
     dist = jnp.maximum(jnp.maximum(lo - d, d - hi), 0.0)
     gap = jnp.sort(dist, axis=-1)[..., 1]  # second smallest: two players in the zone

@@ -10,7 +10,9 @@ parameters with the lowest validation error seen (the initial ones count, as epo
 
 The epochs run inside `lax.scan` in compiled chunks of `chunk_epochs`; between chunks
 Python only reports progress and checks which runs have stopped. Runs train together
-under `vmap`: a stopped run's state is frozen (`jnp.where`) while the others go on. With
+under `vmap`, split over the local devices (one per CPU core by default, see the package
+docstring) when there are at least as many runs: a stopped run's state is frozen
+(`jnp.where`) while the others go on. With
 `TrainOptions(shrink_batch=True)`, once the runs still going fit a smaller batch (a power of
 two: 16, 8, 4, 2, 1), the next chunks train only those (gathered along the run axis; the
 stopped runs' frozen states are left where they are), so the batch stops doing the stopped
@@ -29,6 +31,7 @@ import numpy as np
 import optax
 from jaxtyping import Array, Bool, Float, Int
 
+from .._devices import device_mesh, map_over_devices
 from ._models import AbstractPolicyModel, model_count, stack_models, trainable_filter, unstack_models
 from ._normalisation import DTYPE
 from ._samples import TrainingSet, stack_sets
@@ -182,8 +185,28 @@ def _init_many(models, validation_set, options):
 
 
 @eqx.filter_jit
-def _chunk_many(state, frozen, train_sets, validation_set, options):
-    return eqx.filter_vmap(lambda s, f, d: _chunk_one(s, f, d, validation_set, options))(state, frozen, train_sets)
+def _chunk_many(state, frozen, train_sets, validation_set, options, mesh):
+    """One chunk of epochs for every run, the runs split over `mesh`'s devices (padded
+    with copies of the last run to a multiple of the device count; dropped after)."""
+    runs = int(state.done.shape[0])
+    pad = 0 if mesh is None else -runs % mesh.size
+    batch = (state, frozen, train_sets)
+    if pad:
+        batch = jax.tree.map(
+            lambda a: jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)]) if eqx.is_array(a) else a, batch
+        )
+    out = map_over_devices(
+        mesh, lambda s, f, d, v: _chunk_one(s, f, d, v, options), *batch, shared=(validation_set,)
+    )
+    return jax.tree.map(lambda a: a[:runs], out) if pad else out
+
+
+def _run_mesh(runs: int):
+    """The devices a batch of `runs` runs trains on: all local ones when there are at
+    least as many runs (`device_mesh`), else one (`None`), so a single run is not
+    duplicated."""
+    mesh = device_mesh()
+    return mesh if mesh is not None and runs >= mesh.size else None
 
 
 def _batch_size(going: int, runs: int) -> int:
@@ -250,7 +273,7 @@ def train_many(
     batch = np.arange(R)  # the runs the compiled chunks train (all, or the ones still going)
     working = (state, frozen, train_sets)
     while True:
-        sub = _chunk_many(*working, validation_set, options)
+        sub = _chunk_many(*working, validation_set, options, _run_mesh(batch.size))
         state = sub if batch.size == R else _put_rows(state, sub, batch)
         done = np.asarray(state.done)
         if progress is not None:

@@ -1,0 +1,59 @@
+"""A batch's leading axis, split over the local devices (`jax.sharding`).
+
+`solve` shards its lanes (state x guess pairs) and `learn.train_many` its runs this way: a
+1-D mesh over `jax.local_devices()` (the GPUs of a machine; on CPU one device per core, see
+the package docstring), each device running `vmap` of the per-item function on its own
+block, so no item's arithmetic involves another device.
+"""
+
+from collections.abc import Callable
+
+import equinox as eqx
+import jax
+import numpy as np
+from jax.sharding import Mesh, PartitionSpec
+
+DEVICE_AXIS = "devices"
+"""Name of the mesh axis that batches are split along."""
+
+
+def device_mesh() -> Mesh | None:
+    """The 1-D mesh over `jax.local_devices()` (axis `DEVICE_AXIS`), or `None` with a
+    single local device (then nothing is sharded).
+
+    Under `jax.distributed` these are the calling process's own devices: every process
+    works on its own batches."""
+    devices = jax.local_devices()
+    if len(devices) == 1:
+        return None
+    return Mesh(np.asarray(devices), (DEVICE_AXIS,))
+
+
+def map_over_devices(mesh: Mesh | None, fn: Callable, *mapped, shared=()):
+    """`eqx.filter_vmap(fn)` over the leading axis of the `mapped` pytrees' arrays, with
+    the `shared` ones passed whole to every call: `fn(*items, *shared)`. With a mesh, each device maps
+    its own block of the leading axis (`jax.shard_map`; `shared` replicated), so the
+    leading size must be a multiple of `mesh.size` (callers pad). Non-array leaves (the static
+    parts of modules) are closed over, not mapped.
+
+    `check_vma=False`: every output varies over the mapped axis (out_specs says so), and
+    loops inside `fn` mix per-item values with replicated ones, which the varying-axes type
+    check would otherwise reject."""
+    if mesh is None:
+        return eqx.filter_vmap(lambda *items: fn(*items, *shared))(*mapped)
+    size = jax.tree.leaves(mapped)[0].shape[0]
+    if size % mesh.size:
+        raise ValueError(
+            f"map_over_devices: the leading size {size} must be a multiple of the {mesh.size} devices"
+        )
+    arrays, static = eqx.partition((mapped, shared), eqx.is_array)
+
+    def block(mapped_arrays, shared_arrays):
+        items, common = eqx.combine((mapped_arrays, shared_arrays), static)
+        return eqx.filter_vmap(lambda *i: fn(*i, *common))(*items)
+
+    split, whole = PartitionSpec(DEVICE_AXIS), PartitionSpec()
+    sharded = jax.shard_map(
+        block, mesh=mesh, in_specs=(split, whole), out_specs=split, check_vma=False
+    )
+    return sharded(*arrays)
