@@ -31,8 +31,9 @@ def disable_ynn_fusion() -> None:
     if _backend_started():
         warnings.warn(
             "nash_jax was imported after JAX started its backend, so XLA:CPU's YNNPACK "
-            "fusion stays on and the solver runs several times slower on CPU. Import "
-            "nash_jax first, or set XLA_FLAGS=--xla_cpu_experimental_ynn_fusion_type=",
+            "fusion stays on and the solver runs several times slower on CPU (and JAX keeps "
+            "its CPU device count: one core per device). Import nash_jax first, or set "
+            "XLA_FLAGS=--xla_cpu_experimental_ynn_fusion_type=",
             stacklevel=3,
         )
         return

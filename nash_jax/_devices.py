@@ -1,6 +1,7 @@
 """A batch's leading axis, split over the local devices (`jax.sharding`).
 
-`solve` shards its lanes (state x guess pairs) and `learn.train_many` its runs this way: a
+`solve` shards its lanes (state x guess pairs), `learn.train_many` its runs and
+`learn.closed_loop` its initial states this way: a
 1-D mesh over `jax.local_devices()` (the GPUs of a machine; on CPU one device per core, see
 the package docstring), each device running `vmap` of the per-item function on its own
 block, so no item's arithmetic involves another device.
@@ -10,6 +11,7 @@ from collections.abc import Callable
 
 import equinox as eqx
 import jax
+import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, PartitionSpec
 
@@ -31,10 +33,11 @@ def device_mesh() -> Mesh | None:
 
 def map_over_devices(mesh: Mesh | None, fn: Callable, *mapped, shared=()):
     """`eqx.filter_vmap(fn)` over the leading axis of the `mapped` pytrees' arrays, with
-    the `shared` ones passed whole to every call: `fn(*items, *shared)`. With a mesh, each device maps
-    its own block of the leading axis (`jax.shard_map`; `shared` replicated), so the
-    leading size must be a multiple of `mesh.size` (callers pad). Non-array leaves (the static
-    parts of modules) are closed over, not mapped.
+    the `shared` ones passed whole to every call: `fn(*items, *shared)`. With a mesh, each
+    device maps its own block of the leading axis (`jax.shard_map`; `shared` replicated);
+    a leading size that is not a multiple of the device count is padded with copies of the
+    last item, whose results are dropped. Non-array leaves (the static parts of modules)
+    are closed over, not mapped.
 
     `check_vma=False`: every output varies over the mapped axis (out_specs says so), and
     loops inside `fn` mix per-item values with replicated ones, which the varying-axes type
@@ -42,9 +45,11 @@ def map_over_devices(mesh: Mesh | None, fn: Callable, *mapped, shared=()):
     if mesh is None:
         return eqx.filter_vmap(lambda *items: fn(*items, *shared))(*mapped)
     size = jax.tree.leaves(mapped)[0].shape[0]
-    if size % mesh.size:
-        raise ValueError(
-            f"map_over_devices: the leading size {size} must be a multiple of the {mesh.size} devices"
+    pad = -size % mesh.size
+    if pad:
+        mapped = jax.tree.map(
+            lambda a: jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)]) if eqx.is_array(a) else a,
+            mapped,
         )
     arrays, static = eqx.partition((mapped, shared), eqx.is_array)
 
@@ -56,4 +61,5 @@ def map_over_devices(mesh: Mesh | None, fn: Callable, *mapped, shared=()):
     sharded = jax.shard_map(
         block, mesh=mesh, in_specs=(split, whole), out_specs=split, check_vma=False
     )
-    return sharded(*arrays)
+    out = sharded(*arrays)
+    return jax.tree.map(lambda a: a[:size], out) if pad else out

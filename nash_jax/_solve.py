@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
-from jaxtyping import Array, ArrayLike, Float
+from jaxtyping import ArrayLike, Float
 
 from ._devices import DEVICE_AXIS, device_mesh, map_over_devices
 from ._equilibria import Equilibria
@@ -381,8 +381,9 @@ def solve(
       lanes that converged or used up `max_iterations` leave and pending lanes take their
       slots, so a batch costs the sum of its lanes' iterations (in rounds, and in chunks
       of 16 lanes: slots without a live lane are not computed), not the slowest lane's.
-      With several local devices (`jax.local_devices()`) every batch is split over them
-      along the lane axis (`jax.sharding`, `nash_jax._devices.device_mesh`), and the lane count of a batch is
+      With several local devices (`jax.local_devices()`; on CPU one per core, see the
+      package docstring) every batch is split over them along the lane axis
+      (`jax.sharding`, `nash_jax._devices.device_mesh`), and the lane count of a batch is
       rounded up to a multiple of the device count; with one device nothing changes.
     - `progress`: optional callback `progress(lanes_done, lanes_total)` after each round.
 

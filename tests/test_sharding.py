@@ -16,7 +16,7 @@ import jax
 import numpy as np
 import pytest
 
-import nash_jax
+import nash_jax  # noqa: F401  (sets up the CPU devices before anything starts JAX)
 from nash_jax import _solve
 from nash_jax._cpu_backend import cpu_device_count
 from nash_jax._devices import device_mesh, map_over_devices
@@ -142,22 +142,21 @@ def test_shard_owner_assigns_round_robin() -> None:
         shard_owner(-1, 2)
 
 
-def test_map_over_devices_equals_vmap_and_needs_whole_blocks() -> None:
+def test_map_over_devices_equals_vmap_and_pads_to_whole_blocks() -> None:
     mesh = device_mesh()
     if mesh is None:
         pytest.skip("one local device: nothing to split")
     n = mesh.size
-    items = {"a": np.arange(2.0 * n * 3).reshape(2 * n, 3), "k": np.arange(2 * n)}
     shared = np.array([1.0, -2.0, 0.5])
 
     def fn(item, w):
         return item["a"] @ w + item["k"]
 
-    out = jax.jit(lambda i, w: map_over_devices(mesh, fn, i, shared=(w,)))(items, shared)
-    np.testing.assert_array_equal(out, jax.vmap(fn, (0, None))(items, shared))
-    assert len(out.sharding.device_set) == n
-    with pytest.raises(ValueError, match="multiple of the"):
-        map_over_devices(mesh, fn, {"a": items["a"][:1], "k": items["k"][:1]}, shared=(shared,))
+    for size in (2 * n, 2 * n + 1):  # a whole number of blocks, and one padded
+        items = {"a": np.arange(size * 3.0).reshape(size, 3), "k": np.arange(size)}
+        out = jax.jit(lambda i, w: map_over_devices(mesh, fn, i, shared=(w,)))(items, shared)
+        np.testing.assert_array_equal(out, jax.vmap(fn, (0, None))(items, shared))
+        assert out.shape == (size,)
 
 
 def test_training_runs_split_over_the_devices_only_when_there_are_enough() -> None:

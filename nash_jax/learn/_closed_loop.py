@@ -64,13 +64,9 @@ def _rollouts(models, game, x0, t0, dt, n_steps: int):
     def per_state(x, models):
         return eqx.filter_vmap(lambda model: one(model, x))(models)
 
-    # the states split over the local devices (padded with copies of the last one)
-    mesh = device_mesh()
-    n = x0.shape[0]
-    pad = 0 if mesh is None else -n % mesh.size
-    xs = jnp.concatenate([x0, jnp.repeat(x0[-1:], pad, axis=0)]) if pad else x0
-    states, controls = map_over_devices(mesh, per_state, xs, shared=(models,))
-    states, controls = (jnp.swapaxes(a[:n], 0, 1) for a in (states, controls))  # (M, N, ...)
+    # the states split over the local devices
+    states, controls = map_over_devices(device_mesh(), per_state, x0, shared=(models,))
+    states, controls = (jnp.swapaxes(a, 0, 1) for a in (states, controls))  # (M, N, ...)
     d = states[..., pos]  # (M, N, K, P)
     dist = jnp.maximum(jnp.maximum(lo - d, d - hi), 0.0)
     gap = jnp.sort(dist, axis=-1)[..., 1]  # second smallest: two players in the zone

@@ -186,19 +186,11 @@ def _init_many(models, validation_set, options):
 
 @eqx.filter_jit
 def _chunk_many(state, frozen, train_sets, validation_set, options, mesh):
-    """One chunk of epochs for every run, the runs split over `mesh`'s devices (padded
-    with copies of the last run to a multiple of the device count; dropped after)."""
-    runs = int(state.done.shape[0])
-    pad = 0 if mesh is None else -runs % mesh.size
-    batch = (state, frozen, train_sets)
-    if pad:
-        batch = jax.tree.map(
-            lambda a: jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)]) if eqx.is_array(a) else a, batch
-        )
-    out = map_over_devices(
-        mesh, lambda s, f, d, v: _chunk_one(s, f, d, v, options), *batch, shared=(validation_set,)
-    )
-    return jax.tree.map(lambda a: a[:runs], out) if pad else out
+    """One chunk of epochs for every run, the runs split over `mesh`'s devices."""
+    return map_over_devices(
+        mesh, lambda s, f, d, v: _chunk_one(s, f, d, v, options), state, frozen, train_sets,
+        shared=(validation_set,),
+    )  # fmt: skip
 
 
 def _run_mesh(runs: int):
