@@ -1,7 +1,7 @@
 """A batch's leading axis, split over the local devices (`jax.sharding`).
 
-`solve` shards its lanes (state x guess pairs), `learn.train_many` its runs and
-`learn.closed_loop` its initial states this way: a
+`solve` shards its lanes (state x guess pairs) and `learn.closed_loop` its initial states
+this way: a
 1-D mesh over `jax.local_devices()` (the GPUs of a machine; on CPU one device per core, see
 the package docstring), each device running `vmap` of the per-item function on its own
 block, so no item's arithmetic involves another device.

@@ -157,14 +157,3 @@ def test_map_over_devices_equals_vmap_and_pads_to_whole_blocks() -> None:
         out = jax.jit(lambda i, w: map_over_devices(mesh, fn, i, shared=(w,)))(items, shared)
         np.testing.assert_array_equal(out, jax.vmap(fn, (0, None))(items, shared))
         assert out.shape == (size,)
-
-
-def test_training_runs_split_over_the_devices_only_when_there_are_enough() -> None:
-    from nash_jax.learn._train import _run_mesh
-
-    mesh = device_mesh()
-    assert _run_mesh(1) is None
-    if mesh is None:
-        assert _run_mesh(20) is None
-    else:
-        assert _run_mesh(mesh.size - 1) is None and _run_mesh(mesh.size) == mesh == _run_mesh(20)

@@ -10,9 +10,8 @@ parameters with the lowest validation error seen (the initial ones count, as epo
 
 The epochs run inside `lax.scan` in compiled chunks of `chunk_epochs`; between chunks
 Python only reports progress and checks which runs have stopped. Runs train together
-under `vmap`, split over the local devices (one per CPU core by default, see the package
-docstring) when there are at least as many runs: a stopped run's state is frozen
-(`jnp.where`) while the others go on. With
+under `vmap` on one device (splitting them over the CPU devices did not pay: see
+docs/LEARNING.md): a stopped run's state is frozen (`jnp.where`) while the others go on. With
 `TrainOptions(shrink_batch=True)`, once the runs still going fit a smaller batch (a power of
 two: 16, 8, 4, 2, 1), the next chunks train only those (gathered along the run axis; the
 stopped runs' frozen states are left where they are), so the batch stops doing the stopped
@@ -31,7 +30,6 @@ import numpy as np
 import optax
 from jaxtyping import Array, Bool, Float, Int
 
-from .._devices import device_mesh, map_over_devices
 from ._models import AbstractPolicyModel, model_count, stack_models, trainable_filter, unstack_models
 from ._normalisation import DTYPE
 from ._samples import TrainingSet, stack_sets
@@ -185,20 +183,8 @@ def _init_many(models, validation_set, options):
 
 
 @eqx.filter_jit
-def _chunk_many(state, frozen, train_sets, validation_set, options, mesh):
-    """One chunk of epochs for every run, the runs split over `mesh`'s devices."""
-    return map_over_devices(
-        mesh, lambda s, f, d, v: _chunk_one(s, f, d, v, options), state, frozen, train_sets,
-        shared=(validation_set,),
-    )  # fmt: skip
-
-
-def _run_mesh(runs: int):
-    """The devices a batch of `runs` runs trains on: all local ones when there are at
-    least as many runs (`device_mesh`), else one (`None`), so a single run is not
-    duplicated."""
-    mesh = device_mesh()
-    return mesh if mesh is not None and runs >= mesh.size else None
+def _chunk_many(state, frozen, train_sets, validation_set, options):
+    return eqx.filter_vmap(lambda s, f, d: _chunk_one(s, f, d, validation_set, options))(state, frozen, train_sets)
 
 
 def _batch_size(going: int, runs: int) -> int:
@@ -265,7 +251,7 @@ def train_many(
     batch = np.arange(R)  # the runs the compiled chunks train (all, or the ones still going)
     working = (state, frozen, train_sets)
     while True:
-        sub = _chunk_many(*working, validation_set, options, _run_mesh(batch.size))
+        sub = _chunk_many(*working, validation_set, options)
         state = sub if batch.size == R else _put_rows(state, sub, batch)
         done = np.asarray(state.done)
         if progress is not None:
