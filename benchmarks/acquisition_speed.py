@@ -22,7 +22,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-import nash_jax  # first: it sets XLA flags before JAX starts its backend
+import nash_jax  # first: it sets up the CPU backend before JAX starts it
 from nash_jax import data
 from nash_jax.learn._acquisition import acquisition_scores, acquisition_scores_many
 from nash_jax.learn._models import make_model, stack_models

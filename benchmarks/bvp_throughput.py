@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-import nash_jax  # first: it sets XLA flags before JAX starts its backend
+import nash_jax  # first: it sets up the CPU backend before JAX starts it
 from nash_jax import _scipy_reference as ref
 
 import jax  # noqa: E402  (after nash_jax on purpose)

@@ -40,7 +40,7 @@ from typing import Any
 
 import numpy as np
 
-import nash_jax  # first: it sets XLA flags before JAX starts its backend
+import nash_jax  # first: it sets up the CPU backend before JAX starts it
 from nash_jax import differentiable_equilibria, value_gradients
 from nash_jax._differentiable import _GridSolution
 

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-import nash_jax  # first: it sets XLA flags before JAX starts its backend
+import nash_jax  # first: it sets up the CPU backend before JAX starts it
 
 import _results  # noqa: E402  (benchmarks/_results.py)
 

@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-import nash_jax  # first: it sets XLA flags before JAX starts its backend
+import nash_jax  # first: it sets up the CPU backend before JAX starts it
 from nash_jax._solve import SolverOptions, _initial_unknowns, _newton_round
 from nash_jax._x64 import float64_game
 from nash_jax._shooting import ShootingUnknowns

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-import nash_jax  # noqa: F401  first: it sets XLA flags before JAX starts its backend
+import nash_jax  # noqa: F401  first: it sets up the CPU backend before JAX starts it
 
 import jax  # noqa: E402
 

@@ -11,7 +11,8 @@ in that path, jax-ml/jax#39103). Importing nash_jax before JAX starts its CPU ba
 
 CPU devices: XLA:CPU runs the solver's small per-lane arithmetic on one thread per
 device, so importing nash_jax before JAX starts its CPU backend asks for one CPU device
-per usable core (`jax_num_cpu_devices`), and `solve` shards its lanes over them. Set
+per usable core (`jax_num_cpu_devices`), and `solve` and `learn.closed_loop` split their
+batches over them (training stays on one device). Set
 `NASH_JAX_CPU_DEVICES=N` to choose the count (`1`: one device, as plain JAX); a count
 the user already set (`jax_num_cpu_devices`, or `--xla_force_host_platform_device_count`
 in `XLA_FLAGS`) is left alone. Results depend on the count only through roundoff
