@@ -121,14 +121,23 @@ class _Field(eqx.Module):
 
     def __call__(self, t, y, game):
         del t
-        w = y[0] if self.with_losses else y
-        x, lam = unpack(game, _expand(game, w, self.active))
-        dx, dlam = pmp_vector_field(game, x, lam)
-        dz = pack(dx, dlam)
-        dw = dz if self.active is None else dz[np.asarray(self.active)]
-        if not self.with_losses:
-            return dw
-        return dw, game.running_loss(x, equilibrium_controls(game, x, lam))
+        return _field_value(self, y, game)
+
+
+@eqx.filter_jit
+def _field_value(field: _Field, y, game: AbstractGame):
+    """`_Field`'s value, as a nested jitted function: every RK4 stage of every program
+    reuses one trace of the autodiff-derived field (and JAX caches one of each of its
+    derivatives and batchings) instead of tracing it afresh per stage and per program;
+    XLA inlines the call, so the compiled programs compute the same."""
+    w = y[0] if field.with_losses else y
+    x, lam = unpack(game, _expand(game, w, field.active))
+    dx, dlam = pmp_vector_field(game, x, lam)
+    dz = pack(dx, dlam)
+    dw = dz if field.active is None else dz[np.asarray(field.active)]
+    if not field.with_losses:
+        return dw
+    return dw, game.running_loss(x, equilibrium_controls(game, x, lam))
 
 
 def segment_flow(

@@ -24,7 +24,17 @@ class SolverOptions(eqx.Module):
     """Numerical settings of `solve` (all static: changing one recompiles).
 
     - `num_segments`: shooting segments `M` on `[t0, T]`.
-    - `steps_per_segment`: fixed RK4 steps per segment.
+    - `steps_per_segment`: fixed RK4 steps per segment: the discretisation every returned
+      solution satisfies (its residual, values and dense output).
+    - `search_steps_per_segment`: RK4 steps per segment of the globalised Newton search
+      (at most `steps_per_segment`; `None`: `steps_per_segment`). A lane converged on this
+      coarser system is refined on the `steps_per_segment` one by `refine_iterations`
+      plain Newton steps (Newton converges quadratically from there), and only the refined
+      solution's residual counts; on the returned system itself those steps polish the
+      search's roots. The default 5 (RK4 at 0.02 s on the default 30 segments of a 3 s
+      horizon) found the same lowest-sum equilibria as the search at 10 on 512 of 512
+      Latin-hypercube states, in 1.6x less time (docs/SOLVER.md); 4 did not.
+    - `refine_iterations`: plain Newton steps of that refinement.
     - `max_iterations`: Newton iterations per guess before it counts as failed.
     - `round_iterations`: Newton iterations per compiled round (see `solve`).
     - `max_step`: largest change of any unknown in one Newton step (step-length control).
@@ -35,6 +45,8 @@ class SolverOptions(eqx.Module):
 
     num_segments: int = eqx.field(static=True, default=30)
     steps_per_segment: int = eqx.field(static=True, default=10)
+    search_steps_per_segment: int | None = eqx.field(static=True, default=5)
+    refine_iterations: int = eqx.field(static=True, default=3)
     max_iterations: int = eqx.field(static=True, default=40)
     round_iterations: int = eqx.field(static=True, default=5)
     max_step: float = eqx.field(static=True, default=1000.0)
@@ -46,6 +58,15 @@ class SolverOptions(eqx.Module):
     def __check_init__(self):
         if self.num_segments < 1 or self.steps_per_segment < 1:
             raise ValueError("SolverOptions: `num_segments` and `steps_per_segment` must be >= 1")
+        if self.search_steps_per_segment is not None and self.search_steps_per_segment < 1:
+            raise ValueError(
+                "SolverOptions: `search_steps_per_segment` must be None or >= 1, got "
+                f"{self.search_steps_per_segment}"
+            )
+        if self.refine_iterations < 1:
+            raise ValueError(
+                f"SolverOptions: `refine_iterations` must be >= 1, got {self.refine_iterations}"
+            )
         if self.max_iterations < 1 or self.round_iterations < 1:
             raise ValueError("SolverOptions: `max_iterations` and `round_iterations` must be >= 1")
         if not self.max_step > 0:
@@ -55,12 +76,20 @@ class SolverOptions(eqx.Module):
         if not self.tol > 0:
             raise ValueError(f"SolverOptions: `tol` must be > 0, got {self.tol}")
 
+    @property
+    def search_steps(self) -> int:
+        """RK4 steps per segment of the Newton search (`search_steps_per_segment`)."""
+        if self.search_steps_per_segment is None:
+            return self.steps_per_segment
+        return min(self.search_steps_per_segment, self.steps_per_segment)
+
     def shooting(
-        self, game: AbstractGame, active=None, jacobian: str = "forward"
+        self, game: AbstractGame, active=None, jacobian: str = "forward", search=False
     ) -> MultipleShooting:
-        return MultipleShooting(
-            game, self.num_segments, self.steps_per_segment, active, jacobian
-        )
+        """The shooting system of the returned solutions, or with `search=True` the
+        (coarser) one of the Newton search."""
+        steps = self.search_steps if search else self.steps_per_segment
+        return MultipleShooting(game, self.num_segments, steps, active, jacobian)
 
     def newton(self) -> ShootingNewton:
         # The residual test is `atol`; ShootingNewton does not use `rtol`.
@@ -137,7 +166,7 @@ def _newton_round(game, options: SolverOptions, active, mesh, x0, t0, y, budget,
     `live` are returned unchanged, not stopped, with zero steps (the caller ignores them).
     `live` has one entry per device (`(1,)` without a mesh)."""
     # on the active system the variational segment Jacobians are the faster ones
-    shooting = options.shooting(game, active, jacobian="variational")
+    shooting = options.shooting(game, active, jacobian="variational", search=True)
 
     def lane(x, t, y_lane, b):
         sol = solve_shooting(
@@ -187,15 +216,38 @@ def _trajectory(shooting: MultipleShooting, y: ShootingUnknowns, x0, t0, save_st
     return zs, values, residual
 
 
+def _plain_newton(shooting: MultipleShooting, y: ShootingUnknowns, x0, t0, iterations):
+    """`iterations` full Newton steps on one lane's shooting system (no step control:
+    for a start close to the root)."""
+
+    def step(_, y):
+        dy, _, _ = shooting.newton_correction(y, (x0, t0))
+        return jax.tree.map(lambda a, b: a + b, y, dy)
+
+    return jax.lax.fori_loop(0, iterations, step, y)
+
+
 @eqx.filter_jit
 @eqx.debug.assert_max_traces(max_traces=None)  # counts traces: see tests
 def _evaluate(game, options: SolverOptions, active, mesh, x0, t0, y):
-    """Values and residuals of every lane's final unknowns."""
+    """Every lane's final unknowns of the Newton search, refined where the search
+    converged (`options.refine_iterations` plain Newton steps on the returned
+    discretisation: from a root of the coarser search system Newton converges
+    quadratically; on the same system they polish the root to roundoff), the others kept
+    as they are; and their values and residuals on the returned discretisation."""
     shooting = options.shooting(game, active)
+    search = options.shooting(game, active, search=True)
+    # on the active system the variational segment Jacobians are the faster ones
+    newton = options.shooting(game, active, jacobian="variational")
 
     def lane(x, t, y_lane):
+        _, _, found = _trajectory(search, y_lane, x, t, save_steps=False)
+        refined = _plain_newton(newton, y_lane, x, t, options.refine_iterations)
+        y_lane = jax.tree.map(
+            lambda a, b: jnp.where(found < options.tol, a, b), refined, y_lane
+        )
         _, values, residual = _trajectory(shooting, y_lane, x, t, save_steps=False)
-        return values, residual
+        return y_lane, values, residual
 
     return map_over_devices(mesh, lane, x0, t0, y)
 
@@ -207,9 +259,9 @@ def _dense(game, options: SolverOptions, active, mesh, x0, t0, y):
     states, co-states and controls at every RK4 step.
 
     The entries left out of the active system depend on it but not it on them, and
-    enter the full system affinely, so one Newton step on the full system recovers them;
-    a second one (plain, full steps: there is nothing to globalise this close to a root)
-    brings the whole residual to roundoff, which `_trajectory` then measures."""
+    enter the full system affinely, so one plain Newton step on the full system recovers
+    them; the active part comes refined to roundoff (`_evaluate`), so the whole residual,
+    which `_trajectory` then measures, is at roundoff too."""
     reduced = options.shooting(game, active)
     shooting = options.shooting(game)
 
@@ -219,12 +271,7 @@ def _dense(game, options: SolverOptions, active, mesh, x0, t0, y):
         costates0 = jnp.zeros(d - n, yb.costates0.dtype)
         costates0 = costates0.at[reduced._costate_index()].set(yb.costates0)
         nodes = reduced.expand(yb.nodes, jnp.zeros((yb.nodes.shape[0], d), yb.nodes.dtype))
-
-        def newton_step(_, y):
-            dy, _, _ = shooting.newton_correction(y, (x0b, t0b))
-            return jax.tree.map(lambda a, b: a + b, y, dy)
-
-        y_full = jax.lax.fori_loop(0, 2, newton_step, ShootingUnknowns(costates0, nodes))
+        y_full = _plain_newton(shooting, ShootingUnknowns(costates0, nodes), x0b, t0b, 1)
         zs, values, res = _trajectory(shooting, y_full, x0b, t0b, save_steps=True)
         # each segment's last point repeats the next segment's first; keep the final one
         z = jnp.concatenate([zs[:, :-1].reshape(-1, zs.shape[-1]), zs[-1, -1:]])
@@ -430,7 +477,7 @@ def solve(
         y_tier, its = _run_newton(
             game, options, active, mesh, *args, y_tier, slots, progress
         )
-        v, r = _map_batches(
+        y_tier, v, r = _map_batches(
             lambda a, b, c: _evaluate(game, options, active, mesh, a, b, c),
             slots, mesh, *args, y_tier,
         )  # fmt: skip

@@ -572,6 +572,8 @@ def test_x0_shape_error_reports_the_given_shape(game) -> None:
     [
         (dict(num_segments=0), "num_segments"),
         (dict(steps_per_segment=0), "steps_per_segment"),
+        (dict(search_steps_per_segment=0), "search_steps_per_segment"),
+        (dict(refine_iterations=0), "refine_iterations"),
         (dict(max_iterations=0), "max_iterations"),
         (dict(round_iterations=0), "round_iterations"),
         (dict(max_step=0.0), "max_step"),
@@ -588,6 +590,38 @@ def test_invalid_solver_options_raise_naming_the_field(kwargs, field) -> None:
     fractions outside (0, 1], naming the field."""
     with pytest.raises(ValueError, match=re.escape(f"`{field}`")):
         nash_jax.SolverOptions(**kwargs)
+
+
+def test_search_steps_are_capped_by_the_returned_discretisation() -> None:
+    assert nash_jax.SolverOptions().search_steps == 5
+    assert nash_jax.SolverOptions(steps_per_segment=4).search_steps == 4
+    assert nash_jax.SolverOptions(search_steps_per_segment=None).search_steps == 10
+
+
+@pytest.fixture(scope="module")
+def fine_search(game):
+    """The main batch with the Newton search on the returned discretisation itself."""
+    options = nash_jax.SolverOptions(search_steps_per_segment=None)
+    return _numpy(nash_jax.solve(game, STATES, T0, options=options, batch_size=BATCH))
+
+
+def test_coarse_search_refined_finds_the_equilibria_of_the_fine_search(eq, fine_search) -> None:
+    """The default search on half the RK4 steps, refined by plain Newton steps, returns
+    solutions of the same discretisation as a search on it, and on these states the same
+    lowest-sum equilibria: every state converged, residuals below tol, values equal to
+    roundoff (not to the coarse system's discretisation error, ~1e-4 relative)."""
+    assert OPTIONS.search_steps < OPTIONS.steps_per_segment
+    assert eq.converged.all() and fine_search.converged.all()
+    assert np.all(eq.residual < TOL)
+    np.testing.assert_allclose(eq.values, fine_search.values, rtol=1e-9)
+    np.testing.assert_allclose(eq.states, fine_search.states, rtol=1e-8, atol=1e-8)
+    # a guess converged in both searches reached the same equilibrium here (the grids'
+    # basins can differ: 13 guesses converged on the coarse one, 11 on the fine one)
+    both = eq.guess_converged & fine_search.guess_converged
+    assert both.sum() >= 10
+    np.testing.assert_allclose(eq.guess_values[both], fine_search.guess_values[both], rtol=1e-9)
+    # and every converged guess was refined to roundoff, not merely below tol
+    assert np.all(eq.guess_residual[eq.guess_converged] < 1e-9)
 
 
 def test_new_parameters_and_states_reuse_the_compiled_programs() -> None:
