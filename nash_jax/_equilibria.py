@@ -7,9 +7,12 @@ from jaxtyping import Array, Bool, Float, Int
 class Equilibria(eqx.Module):
     """Open-loop Nash equilibria of a batch of `N` initial states.
 
-    Per state, the converged equilibrium with the lowest `V_1 + ... + V_P` over all initial
-    guesses. A state with no converged guess has `converged=False` and NaN `values`; its
-    trajectories are those of the guess with the smallest residual, kept for diagnosis only.
+    Per state, the converged equilibrium with the lowest `V_1 + ... + V_P` over the initial
+    guesses that converged. A state with no converged guess has `converged=False` and NaN
+    `values`; its trajectories are those of the guess with the smallest residual, kept for
+    diagnosis only. A guess that did not converge used up `max_iterations`, diverged
+    (infinite `guess_residual`), or was stopped as stalled after another guess of its
+    state converged (`SolverOptions.stall_iterations`; finite residual, fewer iterations).
 
     Fields (`N` states, `G` guesses, `K` grid points, `P` players, `n` state entries):
     - `x0 (N, n)`, `t0 (N,)`: the games solved, on `[t0, T]`.

@@ -41,6 +41,13 @@ class SolverOptions(eqx.Module):
     - `backtracking`: trial fractions of that step, longest first; the longest one that
       lowers the squared residual (Armijo) is taken. `(1.0,)` turns backtracking off.
     - `tol`: a guess has converged when its max-abs shooting residual is below `tol`.
+    - `stall_iterations`, `stall_factor`: a guess whose residual has not fallen
+      `stall_factor`-fold over its last `stall_iterations` Newton iterations (checked after
+      each round, so a multiple of `round_iterations`) is stopped as stalled once another
+      guess of its state (same tier) has converged; `None` turns this off. Guesses of a
+      state run side by side (they enter the batch together) whenever a tier's guesses
+      fit in `batch_size`, so the rule does not depend on the schedule; where they do not
+      fit, it is off for that state's tier.
     """
 
     num_segments: int = eqx.field(static=True, default=30)
@@ -54,6 +61,8 @@ class SolverOptions(eqx.Module):
         static=True, default=(1.0, 0.5, 0.25, 0.125, 0.0625)
     )
     tol: float = eqx.field(static=True, default=1e-6)
+    stall_iterations: int | None = eqx.field(static=True, default=10)
+    stall_factor: float = eqx.field(static=True, default=10.0)
 
     def __check_init__(self):
         if self.num_segments < 1 or self.steps_per_segment < 1:
@@ -75,6 +84,15 @@ class SolverOptions(eqx.Module):
             raise ValueError("SolverOptions: `backtracking` must be fractions in (0, 1]")
         if not self.tol > 0:
             raise ValueError(f"SolverOptions: `tol` must be > 0, got {self.tol}")
+        if self.stall_iterations is not None and (
+            self.stall_iterations < 1 or self.stall_iterations % self.round_iterations
+        ):
+            raise ValueError(
+                "SolverOptions: `stall_iterations` must be None or a positive multiple of "
+                f"`round_iterations` = {self.round_iterations}, got {self.stall_iterations}"
+            )
+        if not self.stall_factor > 1:
+            raise ValueError(f"SolverOptions: `stall_factor` must be > 1, got {self.stall_factor}")
 
     @property
     def search_steps(self) -> int:
@@ -164,7 +182,10 @@ def _newton_round(game, options: SolverOptions, active, mesh, x0, t0, y, budget,
     in a loop over the chunks that hold live lanes: a round costs its live lanes (rounded
     up to a chunk), not its slots, and a chunk whose lanes are all done stops. Lanes past
     `live` are returned unchanged, not stopped, with zero steps (the caller ignores them).
-    `live` has one entry per device (`(1,)` without a mesh)."""
+    `live` has one entry per device (`(1,)` without a mesh).
+
+    Returns per lane: the unknowns, converged, stopped (converged or diverged), Newton
+    steps taken, and the residual at the start of the last of them."""
     # on the active system the variational segment Jacobians are the faster ones
     shooting = options.shooting(game, active, jacobian="variational", search=True)
 
@@ -174,7 +195,8 @@ def _newton_round(game, options: SolverOptions, active, mesh, x0, t0, y, budget,
         )
         done = sol.result == optx.RESULTS.successful
         diverged = sol.result == optx.RESULTS.nonlinear_divergence
-        return sol.value, done | diverged, sol.stats["num_steps"]
+        # the residual at the start of the round's last iteration
+        return sol.value, done, done | diverged, sol.stats["num_steps"], sol.stats["residual"]
 
     def block(x0, t0, y, budget, live):
         size = x0.shape[0]
@@ -183,7 +205,13 @@ def _newton_round(game, options: SolverOptions, active, mesh, x0, t0, y, budget,
             lambda a: a.reshape(size // c, c, *a.shape[1:]), (x0, t0, y, budget)
         )
         shape = (size // c, c)
-        idle = (chunks[2], jnp.zeros(shape, bool), jnp.zeros(shape, jnp.int32))
+        idle = (
+            chunks[2],
+            jnp.zeros(shape, bool),
+            jnp.zeros(shape, bool),
+            jnp.zeros(shape, jnp.int32),
+            jnp.full(shape, jnp.inf, chunks[0].dtype),
+        )
 
         def run_chunk(i, out):
             result = jax.vmap(lane)(*jax.tree.map(lambda a: a[i], chunks))
@@ -312,24 +340,43 @@ def _put(tree, index, values):
     jax.tree.map(put, tree, values)
 
 
-def _run_newton(game, options, active, mesh, x0, t0, y, slots, progress):
+def _run_newton(game, options, active, mesh, x0, t0, y, slots, progress, states):
     """Continuous batching: `slots` lanes per compiled round; a lane that converges,
-    diverges (non-finite residual) or uses up `max_iterations` leaves its slot, and the
-    next pending lane takes it. The live lanes are packed at the front of every device's
-    block, so once fewer lanes are left than slots the round runs only their chunks
-    (`_newton_round`): an idle slot costs nothing, where a vmapped program would compute it
-    like a live one. Returns the final unknowns and iteration counts of all lanes."""
+    diverges (non-finite residual), stalls (`SolverOptions.stall_iterations`) or uses up
+    `max_iterations` leaves its slot, and pending lanes take it. The lanes of one state
+    (`states`: the state of every lane, each state's lanes consecutive) enter together when
+    they fit in the slots, so they run side by side, round for round, and the stall rule
+    (which looks at the other lanes of a state) sees the same thing whatever the schedule;
+    a state with more lanes than slots enters lane by lane, without the rule. The live
+    lanes are packed at the front of every device's block, so once fewer lanes are left
+    than slots the round runs only their chunks (`_newton_round`): an idle slot costs
+    nothing, where a vmapped program would compute it like a live one. Returns the final
+    unknowns and iteration counts of all lanes."""
     total = x0.shape[0]
     y = jax.tree.map(np.array, y)
     iterations = np.zeros(total, dtype=np.int64)
+    states = np.asarray(states)
     pending = list(range(total))[::-1]
+    left = np.bincount(states)  # lanes of each state not yet admitted
+    side_by_side = left <= slots
+    solved = np.zeros(left.shape, bool)  # a lane of the state has converged
+    window = options.stall_iterations  # in rounds, below
+    if window is not None:
+        window //= options.round_iterations
+    history = np.full((total, options.max_iterations), np.inf)  # residual after each round
+    rounds = np.zeros(total, dtype=np.int64)
     running: list[int] = []
     devices = 1 if mesh is None else mesh.size
     per_device = slots // devices
     finished = 0
     while pending or running:
-        while len(running) < slots and pending:
-            running.append(pending.pop())
+        while pending and len(running) < slots:
+            s = states[pending[-1]]
+            take = left[s] if side_by_side[s] else 1
+            if take > slots - len(running):
+                break
+            running.extend(pending.pop() for _ in range(take))
+            left[s] -= take
         ids = np.asarray(running)
         # running lane k goes to device k % devices, at position k // devices of its block
         k = np.arange(ids.size)
@@ -337,15 +384,25 @@ def _run_newton(game, options, active, mesh, x0, t0, y, slots, progress):
         lanes = np.full(slots, ids[0])  # slots past `live` are not computed
         lanes[slot] = ids
         live = np.bincount(k % devices, minlength=devices).astype(np.int32)
-        y_new, stopped, steps = _newton_round(
+        y_new, converged, stopped, steps, residual = _newton_round(
             game, options, active, mesh, _place(mesh, x0[lanes]), _place(mesh, t0[lanes]),
             jax.tree.map(lambda a: _place(mesh, a[lanes]), y),
             _place(mesh, options.max_iterations - iterations[lanes]), _place(mesh, live),
         )
-        y_new, stopped, steps = jax.tree.map(np.asarray, (y_new, stopped, steps))
+        y_new, converged, stopped, steps, residual = jax.tree.map(
+            np.asarray, (y_new, converged, stopped, steps, residual)
+        )
         _put(y, ids, _take(y_new, slot))
         iterations[ids] += steps[slot]
+        history[ids, rounds[ids]] = residual[slot]
+        rounds[ids] += 1
+        solved[states[ids[converged[slot]]]] = True
         retire = stopped[slot] | (iterations[ids] >= options.max_iterations)
+        if window is not None:
+            r = rounds[ids] - 1
+            earlier = history[ids, np.maximum(r - window, 0)]
+            stalled = (r >= window) & ~(history[ids, r] * options.stall_factor <= earlier)
+            retire |= stalled & solved[states[ids]] & side_by_side[states[ids]]
         running = ids[~retire].tolist()
         finished += int(np.sum(retire))
         if progress is not None:
@@ -475,7 +532,7 @@ def solve(
             slots, mesh, *args, lane_u[lanes],
         )  # fmt: skip
         y_tier, its = _run_newton(
-            game, options, active, mesh, *args, y_tier, slots, progress
+            game, options, active, mesh, *args, y_tier, slots, progress, todo.repeat(cols.size)
         )
         y_tier, v, r = _map_batches(
             lambda a, b, c: _evaluate(game, options, active, mesh, a, b, c),

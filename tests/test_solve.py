@@ -454,19 +454,76 @@ def test_rounds_run_only_the_live_lanes_and_lose_no_lane(monkeypatch, slots) -> 
         stopped = (so_far + steps >= lane_need) & (np.arange(slots) < n)
         done.update(ids[(stopped | (so_far + steps >= max_it))[:n]].tolist())
         y_new = nash_jax.ShootingUnknowns(np.asarray(y.costates0) + steps[:, None], y.nodes)
-        return y_new, stopped, steps
+        return y_new, stopped, stopped, steps, np.ones(slots)  # every lane stalls
 
     monkeypatch.setattr(_solve, "_newton_round", round_stand_in)
     options = nash_jax.SolverOptions(max_iterations=max_it, round_iterations=per_round)
     x0 = np.stack([need, np.arange(total)], axis=1).astype(float)
     y0 = nash_jax.ShootingUnknowns(np.zeros((total, 1)), np.arange(total, dtype=float)[:, None, None])
-    y, iterations = _solve._run_newton(None, options, None, None, x0, np.zeros(total), y0, slots, None)
+    # every lane its own state: no other lane of its state converges, so none is stopped
+    # as stalled although every residual stalls
+    states = np.arange(total)
+    y, iterations = _solve._run_newton(
+        None, options, None, None, x0, np.zeros(total), y0, slots, None, states
+    )
     want = np.minimum(need, max_it)
     np.testing.assert_array_equal(iterations, want)
     np.testing.assert_array_equal(y.costates0[:, 0], want)
     np.testing.assert_array_equal(y.nodes[:, 0, 0], np.arange(total))  # each lane its own
     assert lives[0] == slots and lives[-1] < slots
     assert all(a >= b for a, b in zip(lives, lives[1:]) if b < slots), lives
+
+
+@pytest.mark.parametrize("slots", [2, 3, 16])
+def test_stalled_lanes_stop_once_another_guess_of_their_state_converged(monkeypatch, slots) -> None:
+    """The stall rule in the scheduler, with a stand-in round: state `s` has two lanes;
+    lane `2s` converges after `need[s]` iterations (or never), lane `2s + 1` has a
+    residual that falls `rate[s]`-fold per round. A lane whose residual fell less than
+    10-fold over the last 10 iterations stops at that round's end once its sibling has
+    converged, and only then; a state's two lanes enter the batch together (so the result
+    does not depend on `slots`); a lone lane never stops as stalled."""
+    from nash_jax import _solve
+
+    need = np.array([7, 7, 40, 12, 100, 3, 23])  # 100: never
+    rate = np.array([1.0, 100.0, 1.0, 2.0, 1.0, 3.0, 1.0])
+    max_it, per_round = 40, 5
+    states = np.repeat(np.arange(need.size), 2)
+    total = states.size
+    entered, rounds = {}, []
+
+    def round_stand_in(game, options, active, mesh, x0, t0, y, budget, live):
+        n = int(np.asarray(live)[0])
+        lane = np.asarray(x0)[:, 0].astype(int)
+        so_far = max_it - np.asarray(budget)
+        rounds.append(n)
+        for i in lane[:n]:
+            entered.setdefault(int(i), len(rounds))
+        s = lane // 2
+        first = lane % 2 == 0
+        steps = np.minimum(per_round, np.asarray(budget))
+        steps = np.where(first, np.minimum(steps, np.maximum(need[s] - so_far, 1)), steps)
+        converged = first & (so_far + steps >= need[s]) & (np.arange(slots) < n)
+        residual = np.where(first, 1.0, rate[s] ** -(so_far / per_round))  # at so_far + steps - 1
+        steps[n:] = 0
+        return y, converged, converged, steps, residual
+
+    monkeypatch.setattr(_solve, "_newton_round", round_stand_in)
+    options = nash_jax.SolverOptions(max_iterations=max_it, round_iterations=per_round)
+    x0 = np.stack([np.arange(total), np.zeros(total)], axis=1).astype(float)
+    y0 = nash_jax.ShootingUnknowns(np.zeros((total, 1)), np.zeros((total, 1, 1)))
+    _, iterations = _solve._run_newton(None, options, None, None, x0, np.zeros(total), y0, slots, None, states)
+    first_lane, second_lane = iterations[0::2], iterations[1::2]
+    np.testing.assert_array_equal(first_lane, np.minimum(need, max_it))
+    # residual after rounds 1, 2, 3 is rate^0, rate^-1, rate^-2: rounds 1 and 3 ten
+    # iterations apart, so a lane stalls at iteration 15 unless rate^2 >= 10, and then stops
+    # at the first round end (15, 20, ...) at which its sibling has converged
+    sibling_done = np.maximum(15, -(-np.minimum(need, max_it) // per_round) * per_round)
+    stalls = rate**2 < 10
+    want = np.where(stalls & (need <= max_it), sibling_done, max_it)
+    np.testing.assert_array_equal(want, [15, 40, 40, 15, 40, 15, 25])  # the cases above
+    np.testing.assert_array_equal(second_lane, want)
+    # the two lanes of a state entered in the same round
+    assert all(entered[2 * s] == entered[2 * s + 1] for s in range(need.size)), entered
 
 
 def test_no_converged_guess_gives_nan_not_a_value(one_iteration) -> None:
@@ -574,6 +631,9 @@ def test_x0_shape_error_reports_the_given_shape(game) -> None:
         (dict(steps_per_segment=0), "steps_per_segment"),
         (dict(search_steps_per_segment=0), "search_steps_per_segment"),
         (dict(refine_iterations=0), "refine_iterations"),
+        (dict(stall_iterations=7), "stall_iterations"),
+        (dict(stall_iterations=0), "stall_iterations"),
+        (dict(stall_factor=1.0), "stall_factor"),
         (dict(max_iterations=0), "max_iterations"),
         (dict(round_iterations=0), "round_iterations"),
         (dict(max_step=0.0), "max_step"),
