@@ -33,7 +33,7 @@ class SolverOptions(eqx.Module):
       solution's residual counts; on the returned system itself those steps polish the
       search's roots. The default 5 (RK4 at 0.02 s on the default 30 segments of a 3 s
       horizon) found the same lowest-sum equilibria as the search at 10 on 512 of 512
-      Latin-hypercube states, in 1.6x less time (docs/SOLVER.md); 4 did not.
+      Latin-hypercube states, in 1.7x less time (docs/SOLVER.md); 4 did not.
     - `refine_iterations`: plain Newton steps of that refinement.
     - `max_iterations`: Newton iterations per guess before it counts as failed.
     - `round_iterations`: Newton iterations per compiled round (see `solve`).
@@ -468,8 +468,9 @@ def solve(
     Every (state, guess) pair is one lane of a compiled, vmapped program: diffrax integrates
     the Pontryagin BVP on each segment (RK4, fixed steps, forward-mode Jacobians), a
     step-limited Newton (`ShootingNewton`, run by `optimistix.root_find`) solves the
-    condensed shooting system, and per state the converged guess with the lowest
-    `sum_i V_i` is kept. Enables float64 (`jax_enable_x64`).
+    condensed shooting system on a coarser grid, plain Newton steps refine the converged
+    lanes on the returned one (`SolverOptions`), and per state the converged guess with
+    the lowest `sum_i V_i` is kept. Enables float64 (`jax_enable_x64`).
 
     **Arguments:**
     - `game`: the game, e.g. `nash_jax.intersection()`.
@@ -482,8 +483,8 @@ def solve(
     - `options`: `SolverOptions` (segments, RK4 steps, iterations, step limit, tolerance).
     - `batch_size`: lanes (state x guess pairs) per compiled Newton round; `None` for all
       lanes at once. Lanes are continuously batched: every `round_iterations` iterations,
-      lanes that converged or used up `max_iterations` leave and pending lanes take their
-      slots, so a batch costs the sum of its lanes' iterations (in rounds, and in chunks
+      lanes that converged, stalled or used up `max_iterations` leave and pending lanes
+      (a state's lanes together) take their slots, so a batch costs the sum of its lanes' iterations (in rounds, and in chunks
       of 16 lanes: slots without a live lane are not computed), not the slowest lane's.
       With several local devices (`jax.local_devices()`; on CPU one per core, see the
       package docstring) every batch is split over them along the lane axis

@@ -474,14 +474,14 @@ def test_rounds_run_only_the_live_lanes_and_lose_no_lane(monkeypatch, slots) -> 
     assert all(a >= b for a, b in zip(lives, lives[1:]) if b < slots), lives
 
 
-@pytest.mark.parametrize("slots", [2, 3, 16])
+@pytest.mark.parametrize("slots", [1, 2, 3, 16])
 def test_stalled_lanes_stop_once_another_guess_of_their_state_converged(monkeypatch, slots) -> None:
     """The stall rule in the scheduler, with a stand-in round: state `s` has two lanes;
     lane `2s` converges after `need[s]` iterations (or never), lane `2s + 1` has a
     residual that falls `rate[s]`-fold per round. A lane whose residual fell less than
     10-fold over the last 10 iterations stops at that round's end once its sibling has
     converged, and only then; a state's two lanes enter the batch together (so the result
-    does not depend on `slots`); a lone lane never stops as stalled."""
+    does not depend on `slots`); with one slot they cannot, and the rule is off."""
     from nash_jax import _solve
 
     need = np.array([7, 7, 40, 12, 100, 3, 23])  # 100: never
@@ -521,6 +521,9 @@ def test_stalled_lanes_stop_once_another_guess_of_their_state_converged(monkeypa
     stalls = rate**2 < 10
     want = np.where(stalls & (need <= max_it), sibling_done, max_it)
     np.testing.assert_array_equal(want, [15, 40, 40, 15, 40, 15, 25])  # the cases above
+    if slots == 1:
+        np.testing.assert_array_equal(second_lane, max_it)
+        return
     np.testing.assert_array_equal(second_lane, want)
     # the two lanes of a state entered in the same round
     assert all(entered[2 * s] == entered[2 * s + 1] for s in range(need.size)), entered
