@@ -31,9 +31,9 @@ class SolverOptions(eqx.Module):
       coarser system is refined on the `steps_per_segment` one by `refine_iterations`
       plain Newton steps (Newton converges quadratically from there), and only the refined
       solution's residual counts; on the returned system itself those steps polish the
-      search's roots. The default 5 (RK4 at 0.02 s on the default 30 segments of a 3 s
-      horizon) found the same lowest-sum equilibria as the search at 10 on 512 of 512
-      Latin-hypercube states, in 1.7x less time (docs/SOLVER.md); 4 did not.
+      search's roots. The default 6 (RK4 at 1/60 s on the default 30 segments of a 3 s
+      horizon) found no state's lowest-sum equilibrium worse than the search at 10 on
+      1434 states; 5 found 3 of them worse by 11-64 % (docs/SOLVER.md).
     - `refine_iterations`: plain Newton steps of that refinement.
     - `max_iterations`: Newton iterations per guess before it counts as failed.
     - `round_iterations`: Newton iterations per compiled round (see `solve`).
@@ -52,7 +52,7 @@ class SolverOptions(eqx.Module):
 
     num_segments: int = eqx.field(static=True, default=30)
     steps_per_segment: int = eqx.field(static=True, default=10)
-    search_steps_per_segment: int | None = eqx.field(static=True, default=5)
+    search_steps_per_segment: int | None = eqx.field(static=True, default=6)
     refine_iterations: int = eqx.field(static=True, default=3)
     max_iterations: int = eqx.field(static=True, default=40)
     round_iterations: int = eqx.field(static=True, default=5)

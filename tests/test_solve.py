@@ -656,7 +656,7 @@ def test_invalid_solver_options_raise_naming_the_field(kwargs, field) -> None:
 
 
 def test_search_steps_are_capped_by_the_returned_discretisation() -> None:
-    assert nash_jax.SolverOptions().search_steps == 5
+    assert nash_jax.SolverOptions().search_steps == 6
     assert nash_jax.SolverOptions(steps_per_segment=4).search_steps == 4
     assert nash_jax.SolverOptions(search_steps_per_segment=None).search_steps == 10
 
