@@ -669,7 +669,7 @@ def fine_search(game):
 
 
 def test_coarse_search_refined_finds_the_equilibria_of_the_fine_search(eq, fine_search) -> None:
-    """The default search on half the RK4 steps, refined by plain Newton steps, returns
+    """The default search on fewer RK4 steps, refined by plain Newton steps, returns
     solutions of the same discretisation as a search on it, and on these states the same
     lowest-sum equilibria: every state converged, residuals below tol, values equal to
     roundoff (not to the coarse system's discretisation error, ~1e-4 relative)."""
