@@ -527,13 +527,14 @@ def solve(
         if todo.size == 0:
             break
         lanes = (todo[:, None] * G + cols[None, :]).reshape(-1)
+        rows, c = np.divmod(lanes, G)  # each lane's state and guess
         args = (lane_x0[lanes], lane_t0[lanes])
         y_tier = _map_batches(
             lambda a, b, c: _initial_unknowns(game, options, active, mesh, a, b, c),
             slots, mesh, *args, lane_u[lanes],
         )  # fmt: skip
         y_tier, its = _run_newton(
-            game, options, active, mesh, *args, y_tier, slots, progress, todo.repeat(cols.size)
+            game, options, active, mesh, *args, y_tier, slots, progress, rows
         )
         y_tier, v, r = _map_batches(
             lambda a, b, c: _evaluate(game, options, active, mesh, a, b, c),
@@ -542,7 +543,6 @@ def solve(
         if y is None:
             y = jax.tree.map(lambda a: np.zeros((N * G, *a.shape[1:]), a.dtype), y_tier)
         _put(y, lanes, y_tier)
-        rows, c = np.divmod(lanes, G)
         values[rows, c] = v
         residual[rows, c] = r
         iterations[rows, c] = its
