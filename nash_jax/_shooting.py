@@ -109,24 +109,51 @@ class MultipleShooting(eqx.Module):
         return ends[:-1] - zs[1:], self.terminal_residual(ends[-1])
 
     def newton_correction(
-        self, y: ShootingUnknowns, args
+        self, y: ShootingUnknowns, args, free: tuple[int, ...] | None = None
     ) -> tuple[ShootingUnknowns, Scalar, Scalar]:
         """The full Newton correction at `y`, and the max-abs residual and the sum of
-        squared residuals there."""
+        squared residuals there.
+
+        `free`, if given, restricts the correction to those components of the system's
+        co-states (indices into its BVP state, all `>= n`): the segment Jacobians are
+        taken in those directions only, the other unknowns stay. That is the exact Newton
+        step in them when nothing else depends on them (the entries `active_components`
+        leaves out, given a solved active system): `solve`'s dense pass recovers them so."""
         x0, t0 = args
         zs = self.node_states(y, x0)
         h = self.segment_duration(t0)
-
-        ends, jacs = jax.vmap(self._flow_and_jacobian, in_axes=(0, None))(zs, h)
-        defects = ends[:-1] - zs[1:]
-        c = self.terminal_residual(ends[-1])
-        c_jac = jax.jacfwd(self.terminal_residual)(ends[-1])
         n = x0.shape[0]
         d = zs.shape[-1]
-        pn = d - n
+
+        if free is None:
+            ends, jacs = jax.vmap(self._flow_and_jacobian, in_axes=(0, None))(zs, h)
+            rows, terminal_rows = slice(None), slice(None)
+            unknown0 = np.arange(n, d)  # the co-states at t0
+            size = d
+        else:
+            rows = np.asarray(free)
+            if np.any(rows < n) or np.any(rows >= d):
+                raise ValueError(f"newton_correction: `free` must lie in [{n}, {d}), got {free}")
+
+            def flow_and_jacobian(z):
+                def flow(v):
+                    end = self._flow(z.at[rows].set(v), h)
+                    return end[rows], end
+
+                return jax.jacfwd(flow, has_aux=True)(z[rows])[::-1]
+
+            ends, jacs = jax.vmap(flow_and_jacobian)(zs)
+            terminal_rows = rows - n
+            unknown0 = np.arange(rows.size)  # all free entries are unknowns at t0
+            size = rows.size
+        defects = ends[:-1] - zs[1:]
+        c = self.terminal_residual(ends[-1])
+        c_jac = jax.jacfwd(self.terminal_residual)(ends[-1])[terminal_rows][:, rows]
+        sub = defects[:, rows]
+        k0 = unknown0.size
         # dz_j = S_j a + s_j with dz_0 = (0, a); dz_{j+1} = G_j dz_j + defect_j.
-        S0 = jnp.zeros((d, pn), zs.dtype).at[n:, :].set(jnp.eye(pn, dtype=zs.dtype))
-        s0 = jnp.zeros(d, zs.dtype)
+        S0 = jnp.zeros((size, k0), zs.dtype).at[unknown0, np.arange(k0)].set(1.0)
+        s0 = jnp.zeros(size, zs.dtype)
 
         def propagate(carry, inputs):
             S, s = carry
@@ -135,14 +162,17 @@ class MultipleShooting(eqx.Module):
             return nxt, nxt
 
         (S_last, s_last), (S_rest, s_rest) = jax.lax.scan(
-            propagate, (S0, s0), (jacs[:-1], defects)
+            propagate, (S0, s0), (jacs[:-1], sub)
         )
         K = c_jac @ (jacs[-1] @ S_last)
-        k = c + c_jac @ (jacs[-1] @ s_last)
+        k = c[terminal_rows] + c_jac @ (jacs[-1] @ s_last)
         a = jnp.linalg.solve(K, -k)
         dnodes = jnp.einsum("jdp,p->jd", S_rest, a) + s_rest
         residual = jnp.maximum(jnp.max(jnp.abs(defects)), jnp.max(jnp.abs(c)))
         merit = jnp.sum(defects**2) + jnp.sum(c**2)
+        if free is not None:
+            a = jnp.zeros(y.costates0.size, a.dtype).at[terminal_rows].set(a)
+            dnodes = jnp.zeros_like(y.nodes).at[:, rows].set(dnodes)
         return ShootingUnknowns(a.reshape(y.costates0.shape), dnodes), residual, merit
 
 
@@ -156,14 +186,17 @@ class ShootingNewton(optx.AbstractRootFinder):
     """Newton's method for a `MultipleShooting` system, with step-length control.
 
     Each step takes the condensed Newton correction, scaled down so that no unknown moves
-    by more than `max_step`, then backtracks: of the trial lengths `backtracking` (all
-    evaluated at once, one segment sweep each), it keeps the longest that lowers the sum
-    of squared residuals by the Armijo fraction, else the shortest. Step control is what
-    keeps Newton in the basin of the equilibrium its guess points at (SPEC.md: undamped
-    Newton jumps between equilibria). Terminates once the max-abs residual is below `atol`.
+    by more than `max_step`, then backtracks: of the trial lengths `backtracking`, tried
+    longest first (one segment sweep each), it takes the first that lowers the sum of
+    squared residuals by the Armijo fraction, else the shortest (untried). Step control is
+    what keeps Newton in the basin of the equilibrium its guess points at (SPEC.md:
+    undamped Newton jumps between equilibria). Terminates once the max-abs residual is
+    below `atol`.
 
     Pass the system as `options={"shooting": MultipleShooting(...)}` to
     `optimistix.root_find`, with `fn = shooting.residual` and `args = (x0, t0)`.
+    `solve` runs the same steps, from `trial_lengths` and `accepts`, on whole blocks of
+    lanes (`nash_jax._batched_newton`).
     """
 
     rtol: float
@@ -172,6 +205,25 @@ class ShootingNewton(optx.AbstractRootFinder):
     backtracking: tuple[float, ...] = (1.0,)
     armijo: float = 1e-4
     norm: Any = optx.max_norm
+
+    def trial_lengths(self, dy: ShootingUnknowns) -> tuple[Scalar, Float[Array, " trials"]]:
+        """The size (`norm`) of the correction `dy`, and the step lengths to try: the
+        `backtracking` fractions of `dy` scaled to at most `max_step`."""
+        size = self.norm(dy)
+        scale = jnp.minimum(1.0, self.max_step / size)
+        return size, scale * jnp.asarray(self.backtracking)
+
+    def accepts(
+        self, shooting: "MultipleShooting", y: ShootingUnknowns, dy: ShootingUnknowns,
+        length: Scalar, merit: Scalar, args,
+    ) -> Array:
+        """Whether the step `y + length dy` passes the Armijo test against the sum of
+        squared residuals `merit` at `y` (one segment sweep)."""
+        trial = jax.tree.map(lambda a, b: a + length * b, y, dy)
+        defects, terminal = shooting.residual(trial, args)
+        m = jnp.sum(defects**2) + jnp.sum(terminal**2)
+        m = jnp.where(jnp.isfinite(m), m, jnp.inf)
+        return m <= (1.0 - 2 * self.armijo * length) * merit
 
     def init(self, fn, y, args, options, f_struct, aux_struct, tags):
         del fn, y, args, options, f_struct, aux_struct, tags
@@ -182,25 +234,22 @@ class ShootingNewton(optx.AbstractRootFinder):
         del fn, tags
         shooting: MultipleShooting = options["shooting"]
         dy, residual, merit = shooting.newton_correction(y, args)
-        size = self.norm(dy)
-        scale = jnp.minimum(1.0, self.max_step / size)
-        if len(self.backtracking) > 1:
-            lengths = scale * jnp.asarray(self.backtracking)
+        size, lengths = self.trial_lengths(dy)
+        last = len(self.backtracking) - 1
 
-            def trial_merit(length):
-                trial = jax.tree.map(lambda a, b: a + length * b, y, dy)
-                defects, terminal = shooting.residual(trial, args)
-                m = jnp.sum(defects**2) + jnp.sum(terminal**2)
-                return jnp.where(jnp.isfinite(m), m, jnp.inf)
+        def next_trial(carry):
+            index, _ = carry
+            ok = self.accepts(shooting, y, dy, lengths[index], merit, args)
+            index = jnp.where(ok, index, index + 1)
+            return index, ok | (index == last)
 
-            merits = jax.vmap(trial_merit)(lengths)
-            accept = merits <= (1.0 - 2 * self.armijo * lengths) * merit
-            # the longest accepted trial (trials are ordered longest first), else shortest
-            index = jnp.where(jnp.any(accept), jnp.argmax(accept), len(self.backtracking) - 1)
-            scale = lengths[index]
-        new_y = jax.tree.map(lambda a, b: a + scale * b, y, dy)
+        index, _ = jax.lax.while_loop(
+            lambda carry: ~carry[1], next_trial, (jnp.array(0), jnp.array(last == 0))
+        )
+        length = lengths[index]
+        new_y = jax.tree.map(lambda a, b: a + length * b, y, dy)
         new_state = _ShootingNewtonState(
-            residual=residual, step_size=scale * size, step=state.step + 1
+            residual=residual, step_size=length * size, step=state.step + 1
         )
         return new_y, new_state, None
 

@@ -6,7 +6,6 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optimistix as optx
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from jaxtyping import ArrayLike, Float
 
@@ -16,7 +15,8 @@ from ._game import AbstractGame
 from ._guesses import constant_control_guess
 from ._integrate import segment_trajectory, unpack
 from ._pmp import active_components, equilibrium_controls
-from ._shooting import MultipleShooting, ShootingNewton, ShootingUnknowns, solve_shooting
+from ._batched_newton import map_packed, newton_block
+from ._shooting import MultipleShooting, ShootingNewton, ShootingUnknowns
 from ._x64 import enable_x64, float64_game
 
 
@@ -159,7 +159,8 @@ def _initial_unknowns(game, options: SolverOptions, active, mesh, x0, t0, contro
 
 
 CHUNK = 16
-"""Lanes per chunk of a Newton round: a round runs only the chunks holding live lanes."""
+"""Lanes per chunk of a Newton round (and of the refinement): only the chunks holding
+lanes that need the work are computed."""
 
 
 def _chunk(block: int) -> int:
@@ -178,10 +179,13 @@ def _newton_round(game, options: SolverOptions, active, mesh, x0, t0, y, budget,
     every device's block of lanes, or the lane's remaining `budget` where that is fewer
     (one compiled program for any number of live lanes).
 
-    The block runs in chunks of `_chunk(block)` lanes, one vmapped Newton loop per chunk,
-    in a loop over the chunks that hold live lanes: a round costs its live lanes (rounded
-    up to a chunk), not its slots, and a chunk whose lanes are all done stops. Lanes past
-    `live` are returned unchanged, not stopped, with zero steps (the caller ignores them).
+    Every iteration packs the block's running lanes to the front and computes the Newton
+    correction only for them, then each backtracking trial only for the lanes still
+    without an accepted step, `_chunk(block)` lanes at a time (`newton_block`): a round
+    costs its lanes' own iterations and trials (rounded up to a chunk), not its slots,
+    and not `vmap`'s lockstep, where every lane waits for the slowest of its batch. Lanes
+    past `live` are returned unchanged, not stopped, with zero steps (the caller ignores
+    them).
     `live` has one entry per device (`(1,)` without a mesh).
 
     Returns per lane: the unknowns, converged, stopped (converged or diverged), Newton
@@ -189,36 +193,11 @@ def _newton_round(game, options: SolverOptions, active, mesh, x0, t0, y, budget,
     # on the active system the variational segment Jacobians are the faster ones
     shooting = options.shooting(game, active, jacobian="variational", search=True)
 
-    def lane(x, t, y_lane, b):
-        sol = solve_shooting(
-            shooting, y_lane, x, t, options.newton(), options.round_iterations, b
-        )
-        done = sol.result == optx.RESULTS.successful
-        diverged = sol.result == optx.RESULTS.nonlinear_divergence
-        # the residual at the start of the round's last iteration
-        return sol.value, done, done | diverged, sol.stats["num_steps"], sol.stats["residual"]
-
     def block(x0, t0, y, budget, live):
-        size = x0.shape[0]
-        c = _chunk(size)
-        chunks = jax.tree.map(
-            lambda a: a.reshape(size // c, c, *a.shape[1:]), (x0, t0, y, budget)
-        )
-        shape = (size // c, c)
-        idle = (
-            chunks[2],
-            jnp.zeros(shape, bool),
-            jnp.zeros(shape, bool),
-            jnp.zeros(shape, jnp.int32),
-            jnp.full(shape, jnp.inf, chunks[0].dtype),
-        )
-
-        def run_chunk(i, out):
-            result = jax.vmap(lane)(*jax.tree.map(lambda a: a[i], chunks))
-            return jax.tree.map(lambda o, r: o.at[i].set(r.astype(o.dtype)), out, result)
-
-        out = jax.lax.fori_loop(0, (live[0] + c - 1) // c, run_chunk, idle)
-        return jax.tree.map(lambda a: a.reshape(size, *a.shape[2:]), out)
+        return newton_block(
+            shooting, options.newton(), x0, t0, y, budget, live[0],
+            options.round_iterations, _chunk(x0.shape[0]),
+        )  # fmt: skip
 
     if mesh is None:
         return block(x0, t0, y, budget, live)
@@ -262,22 +241,34 @@ def _evaluate(game, options: SolverOptions, active, mesh, x0, t0, y):
     converged (`options.refine_iterations` plain Newton steps on the returned
     discretisation: from a root of the coarser search system Newton converges
     quadratically; on the same system they polish the root to roundoff), the others kept
-    as they are; and their values and residuals on the returned discretisation."""
+    as they are (the refinement runs only on the converged lanes, packed: `map_packed`);
+    and their values and residuals on the returned discretisation."""
     shooting = options.shooting(game, active)
     search = options.shooting(game, active, search=True)
     # on the active system the variational segment Jacobians are the faster ones
     newton = options.shooting(game, active, jacobian="variational")
 
-    def lane(x, t, y_lane):
-        _, _, found = _trajectory(search, y_lane, x, t, save_steps=False)
-        refined = _plain_newton(newton, y_lane, x, t, options.refine_iterations)
-        y_lane = jax.tree.map(
-            lambda a, b: jnp.where(found < options.tol, a, b), refined, y_lane
-        )
-        _, values, residual = _trajectory(shooting, y_lane, x, t, save_steps=False)
-        return y_lane, values, residual
+    def block(x0, t0, y):
+        def residual_and_values(shooting, x0, t0, y):
+            return jax.vmap(lambda x, t, y: _trajectory(shooting, y, x, t, False)[1:])(x0, t0, y)
 
-    return map_over_devices(mesh, lane, x0, t0, y)
+        _, found = residual_and_values(search, x0, t0, y)
+
+        def refine(lanes):
+            return jax.vmap(
+                lambda x, t, y: _plain_newton(newton, y, x, t, options.refine_iterations)
+            )(x0[lanes], t0[lanes], _take(y, lanes))
+
+        # only the lanes the search solved (the others are kept as they are)
+        y = map_packed(found < options.tol, _chunk(x0.shape[0]), refine, y)
+        values, residual = residual_and_values(shooting, x0, t0, y)
+        return y, values, residual
+
+    if mesh is None:
+        return block(x0, t0, y)
+    spec = PartitionSpec(DEVICE_AXIS)
+    mapped = jax.shard_map(block, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
+    return mapped(x0, t0, y)
 
 
 @eqx.filter_jit
@@ -287,19 +278,25 @@ def _dense(game, options: SolverOptions, active, mesh, x0, t0, y):
     states, co-states and controls at every RK4 step.
 
     The entries left out of the active system depend on it but not it on them, and
-    enter the full system affinely, so one plain Newton step on the full system recovers
-    them; the active part comes refined to roundoff (`_evaluate`), so the whole residual,
-    which `_trajectory` then measures, is at roundoff too."""
+    enter the full system affinely, so one Newton step in them alone (segment Jacobians
+    in those directions only, 4 of 12 for two players:
+    `MultipleShooting.newton_correction(free=...)`) recovers
+    them exactly; the active part comes refined to roundoff (`_evaluate`), so the whole
+    residual, which `_trajectory` then measures, is at roundoff too."""
     reduced = options.shooting(game, active)
     shooting = options.shooting(game)
+    n = game.state_dim
+    d = n * (1 + game.n_players)
+    left_out = () if active is None else tuple(sorted(set(range(n, d)) - set(active)))
 
     def lane(x0b, t0b, yb):
-        n = game.state_dim
-        d = n * (1 + game.n_players)
         costates0 = jnp.zeros(d - n, yb.costates0.dtype)
         costates0 = costates0.at[reduced._costate_index()].set(yb.costates0)
         nodes = reduced.expand(yb.nodes, jnp.zeros((yb.nodes.shape[0], d), yb.nodes.dtype))
-        y_full = _plain_newton(shooting, ShootingUnknowns(costates0, nodes), x0b, t0b, 1)
+        y_full = ShootingUnknowns(costates0, nodes)
+        if left_out:
+            dy, _, _ = shooting.newton_correction(y_full, (x0b, t0b), free=left_out)
+            y_full = jax.tree.map(lambda a, b: a + b, y_full, dy)
         zs, values, res = _trajectory(shooting, y_full, x0b, t0b, save_steps=True)
         # each segment's last point repeats the next segment's first; keep the final one
         z = jnp.concatenate([zs[:, :-1].reshape(-1, zs.shape[-1]), zs[-1, -1:]])
@@ -467,7 +464,8 @@ def solve(
 
     Every (state, guess) pair is one lane of a compiled, vmapped program: diffrax integrates
     the Pontryagin BVP on each segment (RK4, fixed steps, forward-mode Jacobians), a
-    step-limited Newton (`ShootingNewton`, run by `optimistix.root_find`) solves the
+    step-limited Newton (the steps of `ShootingNewton`, an `optimistix` root finder, run
+    on whole blocks of lanes by `nash_jax._batched_newton.newton_block`) solves the
     condensed shooting system on a coarser grid, plain Newton steps refine the converged
     lanes on the returned one (`SolverOptions`), and per state the converged guess with
     the lowest `sum_i V_i` is kept. Enables float64 (`jax_enable_x64`).
@@ -484,8 +482,9 @@ def solve(
     - `batch_size`: lanes (state x guess pairs) per compiled Newton round; `None` for all
       lanes at once. Lanes are continuously batched: every `round_iterations` iterations,
       lanes that converged, stalled or used up `max_iterations` leave and pending lanes
-      (a state's lanes together) take their slots, so a batch costs the sum of its lanes' iterations (in rounds, and in chunks
-      of 16 lanes: slots without a live lane are not computed), not the slowest lane's.
+      (a state's lanes together) take their slots, so a batch costs the sum of its lanes'
+      iterations (within a round every iteration, and every backtracking trial of it,
+      computes only the lanes that need it, in chunks of 16), not the slowest lane's.
       With several local devices (`jax.local_devices()`; on CPU one per core, see the
       package docstring) every batch is split over them along the lane axis
       (`jax.sharding`, `nash_jax._devices.device_mesh`), and the lane count of a batch is
