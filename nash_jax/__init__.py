@@ -34,6 +34,7 @@ from ._pmp import (
     costate_dynamics as costate_dynamics,
     equilibrium_controls as equilibrium_controls,
     hamiltonians as hamiltonians,
+    jacobian_sparsity as jacobian_sparsity,
     pmp_vector_field as pmp_vector_field,
     terminal_costates as terminal_costates,
 )

@@ -168,21 +168,54 @@ def rows_times(a, B):
     return jnp.sum(a[..., :, None] * B, axis=-2)
 
 
+def _column_colouring(sparsity: tuple[tuple[int, ...], ...]) -> np.ndarray:
+    """A colour per column such that no two columns of one colour share a row (greedy,
+    columns in order): one forward-mode tangent per colour gives every nonzero entry."""
+    colour = np.full(len(sparsity), -1)
+    for c in range(len(sparsity)):
+        taken = {colour[b] for row in sparsity if c in row for b in row if b != c}
+        colour[c] = min(set(range(len(sparsity))) - taken)
+    return colour
+
+
 class _VariationalField(eqx.Module):
     """The BVP vector field on `active` components together with its variational
     equation: on `(w, J)`, `(F(w), dF/dw(w) J)`. RK4 on this augmented system gives the
     exact Jacobian of the RK4 flow of `F` (explicit Runge--Kutta methods commute with
-    linearisation), with the field's Jacobian taken once per stage by forward mode from
-    unit tangents and applied to `J` as a small dense product. Against `jax.jacfwd`
-    through the whole flow (dense tangents) it is 2x faster or 3.5x slower depending on
-    how XLA fuses the field (`benchmarks/newton_round.py`, docs/SOLVER.md)."""
+    linearisation), with the field's Jacobian taken once per stage by forward mode and
+    applied to `J` as a small product. Against `jax.jacfwd` through the whole flow (dense
+    tangents) it is 2x faster or 3.5x slower depending on how XLA fuses the field
+    (`benchmarks/newton_round.py`, docs/SOLVER.md).
+
+    `sparsity` (`nash_jax.jacobian_sparsity`: per row of `dF/dw`, its nonzero columns),
+    if given: one tangent per colour of `_column_colouring` instead of one per column
+    (for the intersection game's 8 active components, 2 instead of 8), and the product
+    with `J` over the nonzero entries only. Without it, unit tangents and a dense
+    product."""
 
     field: _Field
+    sparsity: tuple[tuple[int, ...], ...] | None = eqx.field(static=True, default=None)
 
     def __call__(self, t, y, game):
         w, J = y
-        A, dw = jax.jacfwd(lambda v: (self.field(t, v, game),) * 2, has_aux=True)(w)
-        return dw, rows_times(A, J)
+        if self.sparsity is None:
+            A, dw = jax.jacfwd(lambda v: (self.field(t, v, game),) * 2, has_aux=True)(w)
+            return dw, rows_times(A, J)
+        colour = _column_colouring(self.sparsity)
+        seeds = np.eye(colour.max() + 1, dtype=w.dtype)[colour]  # (a, colours)
+        width = max(1, max(len(row) for row in self.sparsity))
+        cols = np.zeros((len(self.sparsity), width), int)
+        nonzero = np.zeros(cols.shape, bool)
+        for r, row in enumerate(self.sparsity):
+            cols[r, : len(row)], nonzero[r, : len(row)] = row, True
+        dw, compressed = jax.vmap(
+            lambda s: jax.jvp(lambda v: self.field(t, v, game), (w,), (s,)),
+            in_axes=1, out_axes=(None, 1),
+        )(jnp.asarray(seeds))
+        # entry (r, cols[r, k]) of dF/dw is in the column of its colour
+        entries = compressed[np.arange(cols.shape[0])[:, None], colour[cols]]
+        entries = jnp.where(nonzero, entries, 0.0)
+        return dw, jnp.sum(entries[:, :, None] * J[cols], axis=1)
 
 
 def segment_flow_and_jacobian(
@@ -191,16 +224,19 @@ def segment_flow_and_jacobian(
     duration: Float[Array, ""],
     steps: int,
     active: tuple[int, ...] | None = None,
+    sparsity: tuple[tuple[int, ...], ...] | None = None,
 ) -> tuple[Float[Array, " bvp"], Float[Array, "bvp bvp"]]:
     """`segment_flow` and its Jacobian in `z0`, by RK4 on the variational equation (the
     same steps, so the Jacobian is the RK4 flow's own, to roundoff).
 
-    **Arguments:** as `segment_flow`.
+    **Arguments:** as `segment_flow`, plus `sparsity`: the vector field's Jacobian
+    pattern on the integrated components (`nash_jax.jacobian_sparsity`), to take it with
+    fewer tangents; `None` takes it densely.
 
     **Returns:** `(z_end, d z_end / d z0)`, shapes `(a,)` and `(a, a)` (`a`: the number of
     components integrated).
     """
-    term = diffrax.ODETerm(_VariationalField(_Field(active)))
+    term = diffrax.ODETerm(_VariationalField(_Field(active), sparsity))
     y0 = (z0, jnp.eye(z0.shape[0], dtype=z0.dtype))
     return integrate_fixed(term, RK4(), y0, 0.0, duration, steps, args=game)
 

@@ -173,3 +173,26 @@ def active_components(
         if grown == active:
             return tuple(int(i) for i in sorted(active))
         active = grown
+
+
+def jacobian_sparsity(
+    game: AbstractGame, active: tuple[int, ...] | None = None, key: jax.Array | None = None,
+    samples: int = 16,
+) -> tuple[tuple[int, ...], ...]:
+    """Where the Jacobian of the BVP vector field on the components `active` (all when
+    `None`) can be nonzero: for each of its rows, the columns (positions within `active`)
+    it depends on, read off the same random points as `active_components`.
+
+    `MultipleShooting(sparsity=...)` takes the variational segment Jacobians with one
+    forward-mode tangent per group of columns that share no row, instead of one per
+    column. A dependency missed here would give a wrong Jacobian, so a slower or failed
+    Newton search, never a wrong answer: every solution's residual is checked.
+
+    **Returns:** one sorted tuple of column indices per row.
+    """
+    key = jax.random.PRNGKey(0) if key is None else key
+    depends = np.asarray(_field_dependencies(game, key, samples))
+    index = np.arange(depends.shape[0]) if active is None else np.asarray(active)
+    return tuple(
+        tuple(int(c) for c in np.flatnonzero(row)) for row in depends[np.ix_(index, index)]
+    )

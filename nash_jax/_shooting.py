@@ -47,7 +47,9 @@ class MultipleShooting(eqx.Module):
     components the variational one took 0.27 s against 0.54 s (512 lanes x 30 segments),
     for its 12 full components 0.56 s against 0.16 s (128 lanes;
     `benchmarks/newton_round.py`); `solve` uses it for the Newton iterations on the
-    active system.
+    active system. `sparsity` (`nash_jax.jacobian_sparsity` of the `active` components)
+    lets the variational one take the field's Jacobian with one tangent per group of
+    columns that share no row; `None`: one per column.
     """
 
     game: AbstractGame
@@ -55,6 +57,7 @@ class MultipleShooting(eqx.Module):
     steps_per_segment: int = eqx.field(static=True)
     active: tuple[int, ...] | None = eqx.field(static=True, default=None)
     jacobian: str = eqx.field(static=True, default="forward")
+    sparsity: tuple[tuple[int, ...], ...] | None = eqx.field(static=True, default=None)
 
     def __check_init__(self):
         if self.jacobian not in ("forward", "variational"):
@@ -90,7 +93,7 @@ class MultipleShooting(eqx.Module):
     def _flow_and_jacobian(self, w, h):
         if self.jacobian == "variational":
             return segment_flow_and_jacobian(
-                self.game, w, h, self.steps_per_segment, self.active
+                self.game, w, h, self.steps_per_segment, self.active, self.sparsity
             )
         jac, end = jax.jacfwd(lambda v: (self._flow(v, h),) * 2, has_aux=True)(w)
         return end, jac

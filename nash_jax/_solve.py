@@ -14,7 +14,7 @@ from ._equilibria import Equilibria
 from ._game import AbstractGame
 from ._guesses import constant_control_guess
 from ._integrate import segment_trajectory, unpack
-from ._pmp import active_components, equilibrium_controls
+from ._pmp import active_components, equilibrium_controls, jacobian_sparsity
 from ._batched_newton import map_packed, newton_block
 from ._shooting import MultipleShooting, ShootingNewton, ShootingUnknowns
 from ._x64 import enable_x64, float64_game
@@ -102,12 +102,13 @@ class SolverOptions(eqx.Module):
         return min(self.search_steps_per_segment, self.steps_per_segment)
 
     def shooting(
-        self, game: AbstractGame, active=None, jacobian: str = "forward", search=False
+        self, game: AbstractGame, active=None, jacobian: str = "forward", search=False,
+        sparsity=None,
     ) -> MultipleShooting:
         """The shooting system of the returned solutions, or with `search=True` the
         (coarser) one of the Newton search."""
         steps = self.search_steps if search else self.steps_per_segment
-        return MultipleShooting(game, self.num_segments, steps, active, jacobian)
+        return MultipleShooting(game, self.num_segments, steps, active, jacobian, sparsity)
 
     def newton(self) -> ShootingNewton:
         # The residual test is `atol`; ShootingNewton does not use `rtol`.
@@ -174,7 +175,9 @@ def _chunk(block: int) -> int:
 
 @eqx.filter_jit
 @eqx.debug.assert_max_traces(max_traces=None)  # counts traces: see tests
-def _newton_round(game, options: SolverOptions, active, mesh, x0, t0, y, budget, live):
+def _newton_round(
+    game, options: SolverOptions, active, mesh, x0, t0, y, budget, live, sparsity=None
+):
     """Up to `options.round_iterations` Newton iterations on the first `live` lanes of
     every device's block of lanes, or the lane's remaining `budget` where that is fewer
     (one compiled program for any number of live lanes).
@@ -191,7 +194,7 @@ def _newton_round(game, options: SolverOptions, active, mesh, x0, t0, y, budget,
     Returns per lane: the unknowns, converged, stopped (converged or diverged), Newton
     steps taken, and the residual at the start of the last of them."""
     # on the active system the variational segment Jacobians are the faster ones
-    shooting = options.shooting(game, active, jacobian="variational", search=True)
+    shooting = options.shooting(game, active, "variational", search=True, sparsity=sparsity)
 
     def block(x0, t0, y, budget, live):
         return newton_block(
@@ -236,7 +239,7 @@ def _plain_newton(shooting: MultipleShooting, y: ShootingUnknowns, x0, t0, itera
 
 @eqx.filter_jit
 @eqx.debug.assert_max_traces(max_traces=None)  # counts traces: see tests
-def _evaluate(game, options: SolverOptions, active, mesh, x0, t0, y):
+def _evaluate(game, options: SolverOptions, active, mesh, x0, t0, y, sparsity=None):
     """Every lane's final unknowns of the Newton search, refined where the search
     converged (`options.refine_iterations` plain Newton steps on the returned
     discretisation: from a root of the coarser search system Newton converges
@@ -246,7 +249,7 @@ def _evaluate(game, options: SolverOptions, active, mesh, x0, t0, y):
     shooting = options.shooting(game, active)
     search = options.shooting(game, active, search=True)
     # on the active system the variational segment Jacobians are the faster ones
-    newton = options.shooting(game, active, jacobian="variational")
+    newton = options.shooting(game, active, "variational", sparsity=sparsity)
 
     def block(x0, t0, y):
         def residual_and_values(shooting, x0, t0, y):
@@ -337,7 +340,7 @@ def _put(tree, index, values):
     jax.tree.map(put, tree, values)
 
 
-def _run_newton(game, options, active, mesh, x0, t0, y, slots, progress, states):
+def _run_newton(game, options, active, mesh, x0, t0, y, slots, progress, states, sparsity=None):
     """Continuous batching: `slots` lanes per compiled round; a lane that converges,
     diverges (non-finite residual), stalls (`SolverOptions.stall_iterations`) or uses up
     `max_iterations` leaves its slot, and pending lanes take it. The lanes of one state
@@ -385,6 +388,7 @@ def _run_newton(game, options, active, mesh, x0, t0, y, slots, progress, states)
             game, options, active, mesh, _place(mesh, x0[lanes]), _place(mesh, t0[lanes]),
             jax.tree.map(lambda a: _place(mesh, a[lanes]), y),
             _place(mesh, options.max_iterations - iterations[lanes]), _place(mesh, live),
+            sparsity,
         )
         y_new, converged, stopped, steps, residual = jax.tree.map(
             np.asarray, (y_new, converged, stopped, steps, residual)
@@ -513,6 +517,7 @@ def solve(
     mesh = device_mesh()
     slots = _round_up(slots, mesh)  # every device gets as many lanes
     active = active_components(game)
+    sparsity = jacobian_sparsity(game, active)
     y = None
     ok = np.zeros((N, G), dtype=bool)
     values = np.full((N, G, game.n_players), np.nan)
@@ -533,10 +538,10 @@ def solve(
             slots, mesh, *args, lane_u[lanes],
         )  # fmt: skip
         y_tier, its = _run_newton(
-            game, options, active, mesh, *args, y_tier, slots, progress, rows
+            game, options, active, mesh, *args, y_tier, slots, progress, rows, sparsity
         )
         y_tier, v, r = _map_batches(
-            lambda a, b, c: _evaluate(game, options, active, mesh, a, b, c),
+            lambda a, b, c: _evaluate(game, options, active, mesh, a, b, c, sparsity),
             slots, mesh, *args, y_tier,
         )  # fmt: skip
         if y is None:

@@ -260,15 +260,20 @@ def test_pmp_vector_field_is_differentiable(game, params) -> None:
     np.testing.assert_allclose(J, J_ref, rtol=1e-10, atol=1e-8)
 
 
+@pytest.mark.parametrize("sparse", [False, True])
 @pytest.mark.parametrize("active", [None, "detected"])
-def test_segment_jacobian_by_variational_equation_is_the_flows_jacobian(game, key, active) -> None:
+def test_segment_jacobian_by_variational_equation_is_the_flows_jacobian(
+    game, key, active, sparse
+) -> None:
     """`segment_flow_and_jacobian` (RK4 on the variational equation, what Newton uses)
     returns the end point of `segment_flow` and its forward-mode Jacobian, for segments that
     start in, and pass through, the collision zone (where the penalty's Hessian moves the
-    co-states) and with the controls on and off their bounds."""
+    co-states) and with the controls on and off their bounds; also with the field's
+    Jacobian taken from its sparsity pattern (compressed tangents, what `solve` uses)."""
     from nash_jax._integrate import segment_flow, segment_flow_and_jacobian
 
     act = nash_jax.active_components(game) if active == "detected" else None
+    pattern = nash_jax.jacobian_sparsity(game, act) if sparse else None
     z = np.asarray(_random_bvp_states(key, 6))
     z[:3, [0, 2]] = np.array([[30.0, 31.0], [34.0, 36.5], [36.0, 37.0]])  # into the box
     if act is not None:
@@ -278,7 +283,7 @@ def test_segment_jacobian_by_variational_equation_is_the_flows_jacobian(game, ke
     @jax.jit
     @jax.vmap
     def both(w):
-        end, jac = segment_flow_and_jacobian(game, w, duration, 10, act)
+        end, jac = segment_flow_and_jacobian(game, w, duration, 10, act, pattern)
         ref_jac = jax.jacfwd(lambda v: segment_flow(game, v, duration, 10, act))(w)
         return end, jac, segment_flow(game, w, duration, 10, act), ref_jac
 
@@ -287,3 +292,23 @@ def test_segment_jacobian_by_variational_equation_is_the_flows_jacobian(game, ke
     scale = np.max(np.abs(ref_jac), axis=(1, 2), keepdims=True)
     np.testing.assert_allclose(jac / scale, ref_jac / scale, rtol=0, atol=1e-13)
     assert np.max(np.abs(ref_jac - np.eye(z.shape[1]))) > 1e-2  # a non-trivial Jacobian
+
+
+def test_jacobian_sparsity_is_spec_hand_rules_and_colours_apart(game) -> None:
+    """On the active components `(d1, v1, d2, v2, lambda_1[d1], lambda_1[v1],
+    lambda_2[d2], lambda_2[v2])`: `d_i' = v_i`, `v_i' = u_i(lambda_i[v_i])`,
+    `lambda_i[d_i]' = dphi_i/dd_i (d1, d2)`, `lambda_i[v_i]' = -lambda_i[d_i]` (SPEC.md);
+    the column colouring puts no two columns of one row in one colour, here 2 colours
+    (tangents) instead of 8."""
+    from nash_jax._integrate import _column_colouring
+
+    act = nash_jax.active_components(game)
+    pattern = nash_jax.jacobian_sparsity(game, act)
+    assert pattern == ((1,), (5,), (3,), (7,), (0, 2), (4,), (0, 2), (6,))
+    colour = _column_colouring(pattern)
+    for row in pattern:
+        assert len({int(colour[c]) for c in row}) == len(row)
+    assert colour.max() + 1 == 2
+    # on the full system: 12 rows, each player's co-state on the other's state included
+    full = nash_jax.jacobian_sparsity(game)
+    assert len(full) == 12 and full[8] == (0, 2)  # lambda_2[d1]' = dphi_2/dd1

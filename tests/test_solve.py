@@ -441,7 +441,7 @@ def test_rounds_run_only_the_live_lanes_and_lose_no_lane(monkeypatch, slots) -> 
     need = rng.integers(1, 60, size=total)  # some lanes never converge
     lives, done = [], set()
 
-    def round_stand_in(game, options, active, mesh, x0, t0, y, budget, live):
+    def round_stand_in(game, options, active, mesh, x0, t0, y, budget, live, sparsity=None):
         assert x0.shape[0] == slots and np.asarray(live).shape == (1,)
         n = int(np.asarray(live)[0])
         lives.append(n)
@@ -491,7 +491,7 @@ def test_stalled_lanes_stop_once_another_guess_of_their_state_converged(monkeypa
     total = states.size
     entered, rounds = {}, []
 
-    def round_stand_in(game, options, active, mesh, x0, t0, y, budget, live):
+    def round_stand_in(game, options, active, mesh, x0, t0, y, budget, live, sparsity=None):
         n = int(np.asarray(live)[0])
         lane = np.asarray(x0)[:, 0].astype(int)
         so_far = max_it - np.asarray(budget)
