@@ -10,11 +10,17 @@ from jaxtyping import Array, Bool, Float, Int
 from ._shooting import MultipleShooting, ShootingNewton, ShootingUnknowns
 
 
-def map_packed(mask, chunk, compute, buffers):
-    """`compute(index)` (per-lane results for the lanes `index`, `(chunk,)`) on the lanes
-    where `mask` holds, `chunk` at a time, packed to the front: a loop over only the chunks
-    that hold such lanes. Their results are written into `buffers`; the other lanes'
-    entries are left as they are."""
+def map_packed(mask: Bool[Array, " lanes"], chunk: int, compute, buffers):
+    """`compute(index)` on the lanes where `mask` holds, packed to the front, `chunk` at a
+    time: a loop over only the chunks that hold such lanes.
+
+    **Arguments:** `mask`; `chunk`, lanes per call of `compute`; `compute`, which maps
+    lane indices `(chunk,)` to a pytree of per-lane results with the structure of
+    `buffers`; `buffers`, arrays with a leading lane axis.
+
+    **Returns:** `buffers` with the results of the masked lanes written in; the other
+    lanes' entries are left as they are (the last chunk's extra lanes are computed and
+    dropped)."""
     order = jnp.argsort(~mask, stable=True)  # masked lanes first, in lane order
     count = jnp.sum(mask)
 
@@ -42,7 +48,13 @@ def newton_block(
     live: Int[Array, ""],
     iterations: int,
     chunk: int,
-) -> tuple[ShootingUnknowns, Bool[Array, " lanes"], Bool[Array, " lanes"], Int[Array, " lanes"], Float[Array, " lanes"]]:
+) -> tuple[
+    ShootingUnknowns,
+    Bool[Array, " lanes"],
+    Bool[Array, " lanes"],
+    Int[Array, " lanes"],
+    Float[Array, " lanes"],
+]:
     """Up to `iterations` of `solver`'s steps on each of the first `live` lanes, as
     `optimistix.root_find(..., max_steps=iterations)` would run them lane by lane, with the
     same arithmetic per lane, but packed: every piece of an iteration (the Newton
@@ -70,12 +82,14 @@ def newton_block(
     state = jax.vmap(lambda _: solver.init(None, None, None, None, None, None, None))(t0)
 
     def terminate(y_old, state, b):
-        # as optimistix's loop: the solver's test, and a non-finite iterate stops the lane
+        """As optimistix's loop: the solver's test on the state after a step from
+        `y_old`, and a non-finite `y_old` stops the lane. Returns stop, converged,
+        diverged."""
         stop, result = solver.terminate(None, None, None, {"budget": b}, state, None)
         finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(a)) for a in jax.tree.leaves(y_old)]))
-        return stop | ~finite, finite & stop & (result == optx.RESULTS.successful), finite & (
-            result == optx.RESULTS.nonlinear_divergence
-        )
+        converged = finite & stop & (result == optx.RESULTS.successful)
+        diverged = finite & (result == optx.RESULTS.nonlinear_divergence)
+        return stop | ~finite, converged, diverged
 
     stop, _, _ = jax.vmap(terminate)(y, state, budget)
     running = (jnp.arange(size) < live) & ~stop
@@ -85,10 +99,9 @@ def newton_block(
         y, state, running, converged, diverged = carry
 
         def correction(index):
-            dy, residual, merit = jax.vmap(shooting.newton_correction)(
+            return jax.vmap(shooting.newton_correction)(
                 jax.tree.map(lambda a: a[index], y), (x0[index], t0[index])
             )
-            return dy, residual, merit
 
         zero = jnp.zeros(size, t0.dtype)
         dy, residual, merit = map_packed(

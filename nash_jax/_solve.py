@@ -239,7 +239,7 @@ def _plain_newton(shooting: MultipleShooting, y: ShootingUnknowns, x0, t0, itera
 
 @eqx.filter_jit
 @eqx.debug.assert_max_traces(max_traces=None)  # counts traces: see tests
-def _evaluate(game, options: SolverOptions, active, mesh, x0, t0, y, sparsity=None):
+def _evaluate(game, options: SolverOptions, active, mesh, x0, t0, y, valid, sparsity=None):
     """Every lane's final unknowns of the Newton search, refined where the search
     converged (`options.refine_iterations` plain Newton steps on the returned
     discretisation: from a root of the coarser search system Newton converges
@@ -251,7 +251,7 @@ def _evaluate(game, options: SolverOptions, active, mesh, x0, t0, y, sparsity=No
     # on the active system the variational segment Jacobians are the faster ones
     newton = options.shooting(game, active, "variational", sparsity=sparsity)
 
-    def block(x0, t0, y):
+    def block(x0, t0, y, valid):
         def residual_and_values(shooting, x0, t0, y):
             return jax.vmap(lambda x, t, y: _trajectory(shooting, y, x, t, False)[1:])(x0, t0, y)
 
@@ -262,16 +262,17 @@ def _evaluate(game, options: SolverOptions, active, mesh, x0, t0, y, sparsity=No
                 lambda x, t, y: _plain_newton(newton, y, x, t, options.refine_iterations)
             )(x0[lanes], t0[lanes], _take(y, lanes))
 
-        # only the lanes the search solved (the others are kept as they are)
-        y = map_packed(found < options.tol, _chunk(x0.shape[0]), refine, y)
+        # only the lanes the search solved (the others are kept as they are), not the
+        # batch's padding (copies of a lane)
+        y = map_packed((found < options.tol) & valid, _chunk(x0.shape[0]), refine, y)
         values, residual = residual_and_values(shooting, x0, t0, y)
         return y, values, residual
 
     if mesh is None:
-        return block(x0, t0, y)
+        return block(x0, t0, y, valid)
     spec = PartitionSpec(DEVICE_AXIS)
     mapped = jax.shard_map(block, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
-    return mapped(x0, t0, y)
+    return mapped(x0, t0, y, valid)
 
 
 @eqx.filter_jit
@@ -311,15 +312,18 @@ def _dense(game, options: SolverOptions, active, mesh, x0, t0, y):
     return map_over_devices(mesh, lane, x0, t0, y)
 
 
-def _map_batches(fn, size, mesh, *arrays):
-    """`fn` over leading-axis batches of exactly `size` (the last padded), placed on the
-    mesh's devices, concatenated."""
+def _map_batches(fn, size, mesh, *arrays, valid=False):
+    """`fn` over leading-axis batches of exactly `size` (the last padded with copies of
+    its last item), placed on the mesh's devices, concatenated. With `valid`, `fn` also
+    gets a boolean batch, `False` on the padding."""
     total = jax.tree.leaves(arrays)[0].shape[0]
     outs = []
     for start in range(0, total, size):
         stop = min(start + size, total)
         pad = size - (stop - start)
         batch = jax.tree.map(lambda a: _place(mesh, _pad(a[start:stop], pad)), arrays)
+        if valid:
+            batch = (*batch, _place(mesh, np.arange(size) < stop - start))
         out = fn(*batch)
         outs.append(jax.tree.map(lambda a: np.asarray(a)[: size - pad], out))
     return jax.tree.map(lambda *a: np.concatenate(a), *outs)
@@ -541,8 +545,8 @@ def solve(
             game, options, active, mesh, *args, y_tier, slots, progress, rows, sparsity
         )
         y_tier, v, r = _map_batches(
-            lambda a, b, c: _evaluate(game, options, active, mesh, a, b, c, sparsity),
-            slots, mesh, *args, y_tier,
+            lambda a, b, c, v: _evaluate(game, options, active, mesh, a, b, c, v, sparsity),
+            slots, mesh, *args, y_tier, valid=True,
         )  # fmt: skip
         if y is None:
             y = jax.tree.map(lambda a: np.zeros((N * G, *a.shape[1:]), a.dtype), y_tier)
