@@ -3,9 +3,10 @@
 correction of `solve`'s dense pass (`MultipleShooting.newton_correction(free=...)`).
 
 A small system (8 segments of 4 RK4 steps) keeps compiling short; the lanes are the
-default game's first guess tier on Latin-hypercube states, whose Newton iterations from
-those guesses backtrack (SolverOptions' five trial lengths), converge at different
-iterations or not at all."""
+default game's first guess tier on Latin-hypercube states: from such guesses most lanes
+backtrack in their first iterations (SolverOptions' five trial lengths; docs/SOLVER.md,
+"Packed iterations and trials", counts them on the default grid), and they converge at
+different iterations or not at all (asserted below)."""
 
 from __future__ import annotations
 
