@@ -63,3 +63,15 @@ def map_over_devices(mesh: Mesh | None, fn: Callable, *mapped, shared=()):
     )
     out = sharded(*arrays)
     return jax.tree.map(lambda a: a[:size], out) if pad else out
+
+
+def map_device_blocks(mesh: Mesh | None, block: Callable, *arrays):
+    """`block(*arrays)` on each device's own block of the leading axis of `arrays`, which
+    must be a multiple of the device count (`jax.shard_map`); the whole arrays without a
+    mesh. For per-device work that is not one item at a time (packing lanes, loops over
+    chunks), where `map_over_devices` maps an item function."""
+    if mesh is None:
+        return block(*arrays)
+    spec = PartitionSpec(DEVICE_AXIS)
+    mapped = jax.shard_map(block, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
+    return mapped(*arrays)

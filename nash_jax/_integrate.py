@@ -1,5 +1,6 @@
 """Fixed-step integration of the Pontryagin BVP's vector field with diffrax."""
 
+import functools
 from typing import ClassVar
 
 import diffrax
@@ -178,6 +179,20 @@ def _column_colouring(sparsity: tuple[tuple[int, ...], ...]) -> np.ndarray:
     return colour
 
 
+@functools.cache
+def _compressed_layout(sparsity: tuple[tuple[int, ...], ...]):
+    """For a Jacobian pattern: the column colouring, one unit seed per colour `(a, k)`,
+    and each row's nonzero columns padded to the widest row `(a, w)` with a mask."""
+    colour = _column_colouring(sparsity)
+    seeds = np.eye(colour.max() + 1)[colour]
+    width = max(1, max(len(row) for row in sparsity))
+    cols = np.zeros((len(sparsity), width), int)
+    nonzero = np.zeros(cols.shape, bool)
+    for r, row in enumerate(sparsity):
+        cols[r, : len(row)], nonzero[r, : len(row)] = row, True
+    return colour, seeds, cols, nonzero
+
+
 class _VariationalField(eqx.Module):
     """The BVP vector field on `active` components together with its variational
     equation: on `(w, J)`, `(F(w), dF/dw(w) J)`. RK4 on this augmented system gives the
@@ -201,17 +216,11 @@ class _VariationalField(eqx.Module):
         if self.sparsity is None:
             A, dw = jax.jacfwd(lambda v: (self.field(t, v, game),) * 2, has_aux=True)(w)
             return dw, rows_times(A, J)
-        colour = _column_colouring(self.sparsity)
-        seeds = np.eye(colour.max() + 1, dtype=w.dtype)[colour]  # (a, colours)
-        width = max(1, max(len(row) for row in self.sparsity))
-        cols = np.zeros((len(self.sparsity), width), int)
-        nonzero = np.zeros(cols.shape, bool)
-        for r, row in enumerate(self.sparsity):
-            cols[r, : len(row)], nonzero[r, : len(row)] = row, True
+        colour, seeds, cols, nonzero = _compressed_layout(self.sparsity)
         dw, compressed = jax.vmap(
             lambda s: jax.jvp(lambda v: self.field(t, v, game), (w,), (s,)),
             in_axes=1, out_axes=(None, 1),
-        )(jnp.asarray(seeds))
+        )(jnp.asarray(seeds, w.dtype))
         # entry (r, cols[r, k]) of dF/dw is in the column of its colour
         entries = compressed[np.arange(cols.shape[0])[:, None], colour[cols]]
         entries = jnp.where(nonzero, entries, 0.0)

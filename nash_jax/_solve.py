@@ -9,7 +9,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from jaxtyping import ArrayLike, Float
 
-from ._devices import DEVICE_AXIS, device_mesh, map_over_devices
+from ._devices import DEVICE_AXIS, device_mesh, map_device_blocks, map_over_devices
 from ._equilibria import Equilibria
 from ._game import AbstractGame
 from ._guesses import constant_control_guess
@@ -202,11 +202,7 @@ def _newton_round(
             options.round_iterations, _chunk(x0.shape[0]),
         )  # fmt: skip
 
-    if mesh is None:
-        return block(x0, t0, y, budget, live)
-    spec = PartitionSpec(DEVICE_AXIS)
-    mapped = jax.shard_map(block, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
-    return mapped(x0, t0, y, budget, live)
+    return map_device_blocks(mesh, block, x0, t0, y, budget, live)
 
 
 def _trajectory(shooting: MultipleShooting, y: ShootingUnknowns, x0, t0, save_steps):
@@ -268,11 +264,7 @@ def _evaluate(game, options: SolverOptions, active, mesh, x0, t0, y, valid, spar
         values, residual = residual_and_values(shooting, x0, t0, y)
         return y, values, residual
 
-    if mesh is None:
-        return block(x0, t0, y, valid)
-    spec = PartitionSpec(DEVICE_AXIS)
-    mapped = jax.shard_map(block, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
-    return mapped(x0, t0, y, valid)
+    return map_device_blocks(mesh, block, x0, t0, y, valid)
 
 
 @eqx.filter_jit
