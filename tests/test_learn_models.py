@@ -17,7 +17,7 @@ import pytest
 import nash_jax
 from nash_jax import learn
 from nash_jax.data import reconstruct_costate
-from nash_jax.learn import _checkpoint, _normalisation
+from nash_jax.learn import _checkpoint, _columns, _normalisation
 
 TIMES = np.arange(31) / 10
 
@@ -226,6 +226,47 @@ def test_costate_losses_match_a_numpy_reference(game, split) -> None:
     np.testing.assert_allclose(float(m.training_loss(train, 0.0)), structure_mse, rtol=1e-5)
     bvp = lambda s: np.asarray(val.trajectory[s])  # noqa: E731
     np.testing.assert_allclose(float(m.validation_error(val)), reference(val, bvp, 1.0), rtol=1e-5)
+
+
+def test_mlp_columns_equals_the_mlp_per_input() -> None:
+    z = jax.random.normal(jax.random.key(3), (37, 5), jnp.float32)
+    for final in (lambda a: a, jnp.tanh):
+        net = eqx.nn.MLP(5, 8, 16, 3, activation=jnp.tanh, final_activation=final, key=jax.random.key(4))
+        out = _columns.mlp_columns(net, z.T)
+        assert out.shape == (8, 37)
+        np.testing.assert_allclose(out, jax.vmap(net)(z).T, rtol=1e-5, atol=1e-6)
+
+
+def test_losses_equal_sums_over_the_per_point_model(game, split, train_set) -> None:
+    """The losses evaluate every sample at once (`mlp_columns`); for random weights of both
+    kinds they equal the same sums over the per-point methods (`normalised_value`,
+    `normalised_structure`, `costate_trajectory`), on a set with a late-starting
+    trajectory and padding."""
+    train = learn.training_set(split, game, TIMES, capacity=12 * 31 + 7)
+    val = learn.training_set(split, game, TIMES, trajectories=True)
+    w = np.asarray(val.weight)
+    value = learn.make_model("value", game, train_set, jax.random.key(5))
+    err = np.mean((np.asarray(jax.vmap(value.normalised_value)(val.x, val.t))
+                   - np.asarray(value.value_norm.normalise(val.values))) ** 2, axis=1)  # fmt: skip
+    np.testing.assert_allclose(float(value.validation_error(val)), np.sum(w * err) / np.sum(w), rtol=1e-5)
+
+    m = learn.make_model("costate", game, train_set, jax.random.key(6))
+    keep = (TIMES[None, :] >= np.asarray(val.t)[:, None] - 1e-4)[:, :, None]  # (S, K, 1)
+
+    def trajectory_error(data, truth, scale):  # truth (S, K, P)
+        lam_v = np.asarray(jax.vmap(lambda x, t: m.costate_trajectory(x, t, TIMES)[1])(data.x, data.t))
+        per = np.sum(keep * ((lam_v - truth) / scale) ** 2, axis=(1, 2)) / (2 * np.sum(keep, axis=(1, 2)))
+        return np.sum(np.asarray(data.weight) * per) / np.sum(np.asarray(data.weight))
+
+    np.testing.assert_allclose(float(m.validation_error(val)), trajectory_error(val, np.asarray(val.trajectory), 1.0),
+                               rtol=1e-5)  # fmt: skip
+    keep = (TIMES[None, :] >= np.asarray(train.t)[:, None] - 1e-4)[:, :, None]
+    rebuilt = np.stack([reconstruct_costate(np.asarray(y), TIMES, game)[1] for y in np.asarray(train.structure)])
+    wt = np.asarray(train.weight)
+    structure_err = np.mean((np.asarray(jax.vmap(m.normalised_structure)(train.x, train.t))
+                             - np.asarray(m.structure_norm.normalise(train.structure.reshape(-1, 8)))) ** 2, axis=1)  # fmt: skip
+    expected = np.sum(wt * structure_err) / np.sum(wt) + 0.5 * trajectory_error(train, rebuilt, m.costate_scale)
+    np.testing.assert_allclose(float(m.training_loss(train, 0.5)), expected, rtol=1e-5)
 
 
 def test_make_models_under_vmap_equals_one_by_one(game, train_set) -> None:

@@ -28,6 +28,7 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float, PRNGKeyArray
 
 from .._game import AbstractGame
+from ._columns import mlp_columns
 from ._normalisation import DTYPE, Normalisation, identity, min_max, standardise
 from ._samples import TrainingSet
 from ._structured_costate import structured_costate
@@ -92,6 +93,12 @@ def _inputs(x, t):
     x = jnp.asarray(x, DTYPE)
     t = jnp.asarray(t, DTYPE)
     return jnp.concatenate([x, t[None]])
+
+
+def _input_columns(norm, data):
+    """The normalised inputs `(x, t)` of every sample of `data`, one column each:
+    `(n + 1, S)`."""
+    return norm.normalise(jnp.concatenate([data.x, data.t[:, None]], axis=1)).T
 
 
 def _identity(a):
@@ -271,9 +278,15 @@ class ValueNetwork(AbstractPolicyModel):
 
     def validation_error(self, data):
         """Mean over samples and players of the squared error of the normalised values."""
-        pred = jax.vmap(self.normalised_value)(data.x, data.t)
-        target = self.value_norm.normalise(data.values)
-        return _weighted_mean(jnp.mean((pred - target) ** 2, axis=-1), data.weight)
+        pred = self._value_columns(data)  # (P, S)
+        target = self.value_norm.normalise(data.values).T
+        return _weighted_mean(jnp.mean((pred - target) ** 2, axis=0), data.weight)
+
+    def _value_columns(self, data):
+        """`normalised_value` of every sample, one column each: `(P, S)` (`mlp_columns`)."""
+        z = _input_columns(self.input_norm, data)
+        eta = jax.vmap(self.gate)(data.x)  # (S,)
+        return eta * mlp_columns(self.mu, z) + (1.0 - eta) * mlp_columns(self.nu, z)
 
 
 class CostateNetwork(AbstractPolicyModel):
@@ -375,18 +388,22 @@ class CostateNetwork(AbstractPolicyModel):
         """`lambda_i[v_i]` of one structure `y (P, 4)` on `times (K,)`, `(P, K)`."""
         return structured_costate(y[:, :, None], times, self.alpha, self.horizon)[1]
 
-    def _trajectory_error(self, data, truth, scale):
+    def _structure_columns(self, data):
+        """The normalised structure of every sample, one column each: `(4P, S)`
+        (`mlp_columns`; the same numbers as `vmap(normalised_structure)`, transposed)."""
+        return mlp_columns(self.net, _input_columns(self.input_norm, data))
+
+    def _trajectory_error(self, data, columns, truth, scale):
         """Per sample, the mean over players and grid times `>= t` of the squared error,
-        in units of `scale`, of the predicted `lambda_i[v_i]` against `truth (S, P, K)`:
-        `(S,)`. (Times on the minor axis: with `P = 2` there, XLA's CPU loops vectorise
-        poorly; docs/LEARNING.md, "Compiled loop".)"""
+        in units of `scale`, of the `lambda_i[v_i]` rebuilt from the normalised structure
+        `columns (4P, S)` (clipped as `costate_trajectory` clips it) against
+        `truth (S, P, K)`: `(S,)`. (Times on the minor axis: with `P = 2` there, XLA's CPU
+        loops vectorise poorly; docs/LEARNING.md, "Compiled loop".)"""
         P = len(self.player_states)
         mask = (data.times[None, :] >= data.t[:, None] - 1e-4).astype(DTYPE)  # (S, K)
-
-        def pred(x, t):
-            return self._lambda_v_on(self._clipped(self.structure(x, t), t), data.times)
-
-        diff = (jax.vmap(pred)(data.x, data.t) - truth) / scale  # (S, P, K)
+        y = self.structure_norm.denormalise(columns.T).reshape(-1, P, 4)
+        pred = jax.vmap(lambda y, t: self._lambda_v_on(self._clipped(y, t), data.times))(y, data.t)
+        diff = (pred - truth) / scale  # (S, P, K)
         return jnp.sum(mask[:, None, :] * diff**2, axis=(1, 2)) / jnp.maximum(P * jnp.sum(mask, 1), 1.0)
 
     def loss_targets(self, data):
@@ -400,12 +417,12 @@ class CostateNetwork(AbstractPolicyModel):
         the grid times `>= t`, in units of `costate_scale` (the target, `targets`, is
         rebuilt from the sample's true structure: `loss_targets`)."""
         P = len(self.player_states)
-        pred = jax.vmap(self.normalised_structure)(data.x, data.t)
-        target = self.structure_norm.normalise(data.structure.reshape(-1, 4 * P))
-        loss = _weighted_mean(jnp.mean((pred - target) ** 2, axis=-1), data.weight)
+        pred = self._structure_columns(data)  # (4P, S)
+        target = self.structure_norm.normalise(data.structure.reshape(-1, 4 * P)).T
+        loss = _weighted_mean(jnp.mean((pred - target) ** 2, axis=0), data.weight)
         if trajectory_weight:
             truth = self.loss_targets(data) if targets is None else targets
-            per = self._trajectory_error(data, truth, self.costate_scale)
+            per = self._trajectory_error(data, pred, truth, self.costate_scale)
             loss = loss + trajectory_weight * _weighted_mean(per, data.weight)
         return loss
 
@@ -417,7 +434,8 @@ class CostateNetwork(AbstractPolicyModel):
             truth = jnp.swapaxes(data.trajectory, 1, 2)  # (S, K, P) -> (S, P, K)
         else:
             truth = self.loss_targets(data)
-        return _weighted_mean(self._trajectory_error(data, truth, 1.0), data.weight)
+        per = self._trajectory_error(data, self._structure_columns(data), truth, 1.0)
+        return _weighted_mean(per, data.weight)
 
 
 _KINDS: dict[str, type] = {ValueNetwork.kind: ValueNetwork, CostateNetwork.kind: CostateNetwork}
