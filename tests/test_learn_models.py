@@ -251,16 +251,15 @@ def test_losses_equal_sums_over_the_per_point_model(game, split, train_set) -> N
     np.testing.assert_allclose(float(value.validation_error(val)), np.sum(w * err) / np.sum(w), rtol=1e-5)
 
     m = learn.make_model("costate", game, train_set, jax.random.key(6))
-    keep = (TIMES[None, :] >= np.asarray(val.t)[:, None] - 1e-4)[:, :, None]  # (S, K, 1)
 
     def trajectory_error(data, truth, scale):  # truth (S, K, P)
+        keep = (TIMES[None, :] >= np.asarray(data.t)[:, None] - 1e-4)[:, :, None]  # (S, K, 1)
         lam_v = np.asarray(jax.vmap(lambda x, t: m.costate_trajectory(x, t, TIMES)[1])(data.x, data.t))
         per = np.sum(keep * ((lam_v - truth) / scale) ** 2, axis=(1, 2)) / (2 * np.sum(keep, axis=(1, 2)))
         return np.sum(np.asarray(data.weight) * per) / np.sum(np.asarray(data.weight))
 
     np.testing.assert_allclose(float(m.validation_error(val)), trajectory_error(val, np.asarray(val.trajectory), 1.0),
                                rtol=1e-5)  # fmt: skip
-    keep = (TIMES[None, :] >= np.asarray(train.t)[:, None] - 1e-4)[:, :, None]
     rebuilt = np.stack([reconstruct_costate(np.asarray(y), TIMES, game)[1] for y in np.asarray(train.structure)])
     wt = np.asarray(train.weight)
     structure_err = np.mean((np.asarray(jax.vmap(m.normalised_structure)(train.x, train.t))

@@ -81,8 +81,7 @@ def _compiled(method):
 
 
 def _input_norm(train_set):
-    inputs = jnp.concatenate([train_set.x, train_set.t[:, None]], axis=1)
-    return standardise(inputs, train_set.weight)
+    return standardise(_input_rows(train_set), train_set.weight)
 
 
 def _structure_norm(train_set, P):
@@ -95,10 +94,15 @@ def _inputs(x, t):
     return jnp.concatenate([x, t[None]])
 
 
+def _input_rows(data):
+    """The inputs `(x, t)` of every sample of `data` (`_inputs`), one row each: `(S, n + 1)`."""
+    return jax.vmap(_inputs)(data.x, data.t)
+
+
 def _input_columns(norm, data):
     """The normalised inputs `(x, t)` of every sample of `data`, one column each:
     `(n + 1, S)`."""
-    return norm.normalise(jnp.concatenate([data.x, data.t[:, None]], axis=1)).T
+    return norm.normalise(_input_rows(data)).T
 
 
 def _identity(a):
