@@ -13,9 +13,12 @@ What it measures, all in one run on one machine:
 2. Training (`train_many` vs `train`), for each of `--sizes`: `--runs` runs of `--kind`,
    each on its own random subset of that many train trajectories, for exactly `--epochs`
    epochs (early stopping off: patience > epochs), (a) all in one vmapped `train_many`,
-   (b) one `train` per run in sequence (one compiled program, reused). Each path is
-   compiled first by a warm-up call on the same shapes (timed separately); then the two
-   are timed `--train-repeats` times, interleaved, and the ratio is best (b) / best (a).
+   (b) one `train` per run in sequence (one compiled program, reused), and (c) the same
+   with a Python step per epoch (`chunk_epochs=1`: one compiled epoch, then the
+   early-stopping check in Python, as a training loop written epoch by epoch runs; the
+   authors' PyTorch code trained so). Each path is compiled first by a warm-up call on the
+   same shapes (timed separately); then the three are timed `--train-repeats` times,
+   interleaved; the ratios are best (b) / best (a) and best (c) / best (a).
 
 Prints the figures and writes them, machine information and the command line to a JSON
 file (atomically).
@@ -98,6 +101,7 @@ def main(argv=None) -> dict:
     if not args.skip_training:
         validation = data.validation
         opts = learn.TrainOptions(max_epochs=args.epochs, patience=args.epochs + 1, chunk_epochs=args.epochs)
+        per_epoch = learn.TrainOptions(max_epochs=args.epochs, patience=args.epochs + 1, chunk_epochs=1)
         R = args.runs
         out["training"] = []
         for size in args.sizes:
@@ -110,8 +114,8 @@ def main(argv=None) -> dict:
             def vmapped():
                 return _block(learn.train_many(models, train_sets, validation, opts))
 
-            def sequential():
-                return [_block(learn.train(singles[r], runs[r], validation, opts)) for r in range(R)]
+            def sequential(options=opts):
+                return [_block(learn.train(singles[r], runs[r], validation, options)) for r in range(R)]
 
             t = time.perf_counter()
             _block(learn.train_many(models, train_sets, validation, opts))
@@ -119,25 +123,35 @@ def main(argv=None) -> dict:
             t = time.perf_counter()
             _block(learn.train(singles[0], runs[0], validation, opts))
             s_first = time.perf_counter() - t
-            v_times, s_times = [], []
-            for _ in range(args.train_repeats):  # interleaved: both see the same machine load
+            t = time.perf_counter()
+            _block(learn.train(singles[0], runs[0], validation, per_epoch))
+            e_first = time.perf_counter() - t
+            v_times, s_times, e_times = [], [], []
+            for _ in range(args.train_repeats):  # interleaved: all see the same machine load
                 t = time.perf_counter()
                 vm, vh = vmapped()
                 v_times.append(time.perf_counter() - t)
                 t = time.perf_counter()
                 seq = sequential()
                 s_times.append(time.perf_counter() - t)
+                t = time.perf_counter()
+                sequential(per_epoch)
+                e_times.append(time.perf_counter() - t)
             diff = max(abs(float(seq[r][1].best_validation) - float(vh.best_validation[r])) /
                        max(abs(float(seq[r][1].best_validation)), 1e-12) for r in range(R))  # fmt: skip
-            v_best, s_best = min(v_times), min(s_times)
+            v_best, s_best, e_best = min(v_times), min(s_times), min(e_times)
             record = {
                 "kind": args.kind, "runs": R, "epochs": args.epochs, "n_train": size, "samples_per_run": int(cap),
                 "vmapped_first_call_s": v_first, "sequential_first_run_first_call_s": s_first,
-                "vmapped_s": v_times, "sequential_s": s_times,
+                "sequential_per_epoch_first_run_first_call_s": e_first,
+                "vmapped_s": v_times, "sequential_s": s_times, "sequential_per_epoch_s": e_times,
                 "ratio_sequential_over_vmapped_min": s_best / v_best,
                 "ratio_sequential_over_vmapped_median": float(np.median(s_times) / np.median(v_times)),
+                "ratio_sequential_per_epoch_over_vmapped_min": e_best / v_best,
+                "ratio_sequential_per_epoch_over_vmapped_median": float(np.median(e_times) / np.median(v_times)),
                 "ms_per_run_epoch_vmapped": 1e3 * v_best / (R * args.epochs),
                 "ms_per_run_epoch_sequential": 1e3 * s_best / (R * args.epochs),
+                "ms_per_run_epoch_sequential_per_epoch": 1e3 * e_best / (R * args.epochs),
                 "max_relative_difference_best_validation": diff,
             }  # fmt: skip
             out["training"].append(record)
@@ -145,6 +159,8 @@ def main(argv=None) -> dict:
                   f"each: vmapped {v_best:.2f} s (best of {args.train_repeats}; first call {v_first:.2f} s), "
                   f"sequential {s_best:.2f} s (first run's first call {s_first:.2f} s): sequential / vmapped "
                   f"{s_best / v_best:.2f}x (medians {record['ratio_sequential_over_vmapped_median']:.2f}x); "
+                  f"sequential with a Python step per epoch {e_best:.2f} s, / vmapped {e_best / v_best:.2f}x "
+                  f"(medians {record['ratio_sequential_per_epoch_over_vmapped_median']:.2f}x); "
                   f"max relative difference of the best validation errors {diff:.2e}", flush=True)  # fmt: skip
 
     _results.write_json(args.out, out)
