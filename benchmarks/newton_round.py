@@ -9,7 +9,10 @@
    flow) and `"variational"` (RK4 on the variational equation), timed back to back, with
    the largest difference between the two Jacobians.
 2. One Newton iteration's parts at `--lanes` lanes: the condensed correction (variational
-   Jacobians, as the rounds use) and the five backtracking trials.
+   Jacobians, as the rounds use) and five residual sweeps at once, one per backtracking
+   length: the most one iteration's backtracking can cost (since `313eb45` `solve` tries the
+   lengths longest first, one sweep each, and stops at the first that passes: 2.65 sweeps
+   per lane-iteration on average, docs/SOLVER.md), next to one sweep alone.
 3. One compiled round (`round_iterations` Newton iterations) of `--slots` slots with each
    of `--live` live lanes (one program: only the first call compiles): the round's time
    follows its live lanes, not its slots.
@@ -142,7 +145,7 @@ def main() -> None:
     parts = report["iteration_parts"]
     print(
         f"one Newton iteration, {parts['lanes']} lanes: correction {parts['correction']['min_s']:.3f} s, "
-        f"{len(options.backtracking)} backtracking trials {parts['backtracking_trials']['min_s']:.3f} s "
+        f"{len(options.backtracking)} backtracking trials at once {parts['backtracking_trials']['min_s']:.3f} s "
         f"(one residual {parts['one_residual']['min_s']:.3f} s)"
     )
     for row in report["rounds"]:
