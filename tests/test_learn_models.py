@@ -191,24 +191,35 @@ def test_costate_network_rebuilds_its_costate_from_the_structure(game) -> None:
     np.testing.assert_allclose(big.controls(x, 0.0, game), [10.0, -5.0])
 
 
-def test_costate_losses_match_a_numpy_reference(game, split) -> None:
+@pytest.mark.parametrize("weights", ["constant", "constant beyond T", "random"])
+def test_costate_losses_match_a_numpy_reference(game, split, train_set, weights) -> None:
     """The co-state network's training loss and validation error, recomputed sample by
-    sample in NumPy from the rebuilt trajectories (reconstruct_costate), on a set with a
-    late-starting trajectory (times before its t0 left out) and padding."""
+    sample in NumPy from the trajectories rebuilt (reconstruct_costate) from each sample's
+    structure as the per-point `structure` predicts it, on a set with a late-starting
+    trajectory (times before its t0 left out) and padding; for models whose structure is a
+    constant (one with `t_in`, `t_out` inside `[0, T]`, one with them past `T`, where the
+    clipping to `[t, T]` changes the rebuilt trajectory) and for one with random weights
+    (the losses evaluate every sample at once, `mlp_columns`; the reference goes through
+    the per-point MLP)."""
     train = learn.training_set(split, game, TIMES, capacity=12 * 31 + 7)
     val = learn.training_set(split, game, TIMES, trajectories=True)
-    y = np.array([[4.0, 0.2, 1.5, 30.0], [-2.0, 3.0, 3.0, 0.0]])
-    m = _constant_costate_model(game, y)
+    if weights == "constant":
+        m = _constant_costate_model(game, np.array([[4.0, 0.2, 1.5, 30.0], [-2.0, 3.0, 3.0, 0.0]]))
+    elif weights == "constant beyond T":
+        m = _constant_costate_model(game, np.array([[4.0, 0.2, 3.6, 30.0], [-2.0, 3.2, 3.5, 5.0]]))
+    else:
+        m = learn.make_model("costate", game, train_set, jax.random.key(6))
     T = float(game.horizon)
 
     def reference(data, truth_of, scale):
         w = np.asarray(data.weight)
+        ys = np.asarray(jax.vmap(m.structure)(data.x, data.t), float)  # (S, P, 4)
         per = []
         for s in range(len(w)):
             t = float(data.t[s])
-            y_hat = y.copy()
-            y_hat[:, 1] = np.clip(y[:, 1], t, T)
-            y_hat[:, 2] = np.clip(y[:, 2], y_hat[:, 1], T)
+            y_hat = ys[s].copy()
+            y_hat[:, 1] = np.clip(ys[s, :, 1], t, T)
+            y_hat[:, 2] = np.clip(ys[s, :, 2], y_hat[:, 1], T)
             lam_hat = reconstruct_costate(y_hat, TIMES, game)[1]  # (K, P)
             keep = TIMES >= t - 1e-4
             per.append(np.mean(((lam_hat - truth_of(s)) / scale)[keep] ** 2))
@@ -237,35 +248,16 @@ def test_mlp_columns_equals_the_mlp_per_input() -> None:
         np.testing.assert_allclose(out, jax.vmap(net)(z).T, rtol=1e-5, atol=1e-6)
 
 
-def test_losses_equal_sums_over_the_per_point_model(game, split, train_set) -> None:
-    """The losses evaluate every sample at once (`mlp_columns`); for random weights of both
-    kinds they equal the same sums over the per-point methods (`normalised_value`,
-    `normalised_structure`, `costate_trajectory`), on a set with a late-starting
-    trajectory and padding."""
-    train = learn.training_set(split, game, TIMES, capacity=12 * 31 + 7)
+def test_value_validation_error_equals_the_sum_over_the_per_point_model(game, split, train_set) -> None:
+    """The value network's validation error evaluates every sample at once
+    (`mlp_columns`); for random weights it equals the same sum over `normalised_value`, on
+    a set with a late-starting trajectory and padding."""
     val = learn.training_set(split, game, TIMES, trajectories=True)
     w = np.asarray(val.weight)
     value = learn.make_model("value", game, train_set, jax.random.key(5))
     err = np.mean((np.asarray(jax.vmap(value.normalised_value)(val.x, val.t))
                    - np.asarray(value.value_norm.normalise(val.values))) ** 2, axis=1)  # fmt: skip
     np.testing.assert_allclose(float(value.validation_error(val)), np.sum(w * err) / np.sum(w), rtol=1e-5)
-
-    m = learn.make_model("costate", game, train_set, jax.random.key(6))
-
-    def trajectory_error(data, truth, scale):  # truth (S, K, P)
-        keep = (TIMES[None, :] >= np.asarray(data.t)[:, None] - 1e-4)[:, :, None]  # (S, K, 1)
-        lam_v = np.asarray(jax.vmap(lambda x, t: m.costate_trajectory(x, t, TIMES)[1])(data.x, data.t))
-        per = np.sum(keep * ((lam_v - truth) / scale) ** 2, axis=(1, 2)) / (2 * np.sum(keep, axis=(1, 2)))
-        return np.sum(np.asarray(data.weight) * per) / np.sum(np.asarray(data.weight))
-
-    np.testing.assert_allclose(float(m.validation_error(val)), trajectory_error(val, np.asarray(val.trajectory), 1.0),
-                               rtol=1e-5)  # fmt: skip
-    rebuilt = np.stack([reconstruct_costate(np.asarray(y), TIMES, game)[1] for y in np.asarray(train.structure)])
-    wt = np.asarray(train.weight)
-    structure_err = np.mean((np.asarray(jax.vmap(m.normalised_structure)(train.x, train.t))
-                             - np.asarray(m.structure_norm.normalise(train.structure.reshape(-1, 8)))) ** 2, axis=1)  # fmt: skip
-    expected = np.sum(wt * structure_err) / np.sum(wt) + 0.5 * trajectory_error(train, rebuilt, m.costate_scale)
-    np.testing.assert_allclose(float(m.training_loss(train, 0.5)), expected, rtol=1e-5)
 
 
 def test_make_models_under_vmap_equals_one_by_one(game, train_set) -> None:
