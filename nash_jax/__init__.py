@@ -25,7 +25,7 @@ from ._cpu_backend import split_cpu_into_devices as _split_cpu_into_devices
 _disable_ynn_fusion()
 _split_cpu_into_devices()
 
-from ._equilibria import Equilibria as Equilibria
+from ._equilibria import Equilibria as Equilibria, GuessStatus as GuessStatus
 from ._game import AbstractGame as AbstractGame
 from ._guesses import constant_control_guess as constant_control_guess
 from ._integrate import RK4 as RK4

@@ -68,6 +68,18 @@ class AbstractGame(eqx.Module):
             rows.append(mid.at[i].set(lo[i]))
         return (jnp.stack(rows),)
 
+    def continuation(self) -> tuple["AbstractGame", ...]:
+        """Easier games of the same structure leading to this one, easiest first, or `()`.
+
+        `solve` runs its cold search on the first of them and carries every converged
+        start through the others to this game (continuation, or homotopy, in the game's
+        parameters): where this game's penalty is so sharp that Newton from constant
+        controls rarely converges, the equilibria of a smoother game are close to its own.
+        The games must have this game's class, state, players and static fields; only
+        their array parameters may differ. The default is none.
+        """
+        return ()
+
     def initial_state_box(
         self,
     ) -> tuple[Float[Array, " state"], Float[Array, " state"]] | None:

@@ -160,21 +160,49 @@ def load_equilibria(path: str | os.PathLike) -> tuple[Equilibria, dict[str, Any]
             raise ValueError(
                 f"{path}: unknown format {metadata.get('format')!r}, expected {FORMAT!r}"
             )
-        missing = [name for name in FIELDS if name not in data.files]
+        arrays = {name: data[name] for name in FIELDS if name in data.files}
+        if set(SEARCH_FIELDS) - set(arrays) == set(SEARCH_FIELDS):
+            arrays.update(_search_fields(arrays))  # written before they existed
+        missing = [name for name in FIELDS if name not in arrays]
         if missing:
             raise ValueError(f"{path} lacks the Equilibria field(s) {missing}")
-        eq = Equilibria(**{name: data[name] for name in FIELDS})
+        eq = Equilibria(**arrays)
         if "guesses" in data.files:
             metadata["guesses"] = data["guesses"].tolist()
     return eq, metadata
+
+
+SEARCH_FIELDS = ("distinct", "confident", "guess_status", "guess_source")
+"""The `Equilibria` fields files of older versions lack; `load_equilibria` derives them."""
+
+
+def _search_fields(arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """`SEARCH_FIELDS` from the per-guess arrays of a file written before them: every
+    start was a guess, a failed one that ran is reported out of iterations (older files
+    did not say whether it diverged or stalled)."""
+    from ._equilibria import GuessStatus
+    from ._solve import distinct_equilibria
+
+    ok = np.asarray(arrays["guess_converged"], dtype=bool)
+    totals = np.where(ok, np.asarray(arrays["guess_values"]).sum(-1), np.inf)
+    ran = np.asarray(arrays["guess_iterations"]) > 0
+    status = np.where(ok, GuessStatus.CONVERGED,
+                      np.where(ran, GuessStatus.MAX_ITERATIONS, GuessStatus.NOT_RUN))  # fmt: skip
+    converged = np.asarray(arrays["converged"], dtype=bool)
+    return {
+        "distinct": np.where(converged, distinct_equilibria(totals), 0),
+        "confident": converged & (ok.sum(axis=1) >= 2),
+        "guess_status": status.astype(np.int8),
+        "guess_source": np.full(ok.shape, -1),
+    }
 
 
 def collision_zone_from_metadata(metadata: dict[str, Any]) -> tuple[float, float]:
     """The collision zone `(lo, hi)` of the saved game.
 
     For an `IntersectionGame` the game is rebuilt from its saved parameters
-    (`nash_jax.intersection(...)`) and asked for `collision_zone()`; for another class the
-    zone stored at save time is used.
+    (`nash_jax.games._intersection.intersection_from_params`) and asked for
+    `collision_zone()`; for another class the zone stored at save time is used.
 
     **Arguments:**
     - `metadata`: the metadata returned by `load_equilibria`.
@@ -186,16 +214,9 @@ def collision_zone_from_metadata(metadata: dict[str, Any]) -> tuple[float, float
     game = metadata.get("game", {})
     params = game.get("params", {})
     if game.get("class") == "IntersectionGame":
-        from .games._intersection import intersection
+        from .games._intersection import intersection_from_params
 
-        rebuilt = intersection(
-            int(params["n_players"]),
-            R=params["R"], L=params["L"], W=params["W"], b=params["b"],
-            gamma=params["gamma"], theta=params["theta"], alpha=params["alpha"],
-            vbar=params["vbar"], T=params["horizon"], u_min=params["control_lower"],
-            u_max=params["control_upper"],
-        )  # fmt: skip
-        lo, hi = rebuilt.collision_zone()
+        lo, hi = intersection_from_params(params).collision_zone()
         return float(lo), float(hi)
     if "collision_zone" in game:
         lo, hi = game["collision_zone"]

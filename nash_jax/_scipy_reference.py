@@ -15,7 +15,8 @@ Conventions (``SPEC.md``, the paper's sign convention):
   ``g_i = -alpha d_i(T) + (v_i(T) - vbar)^2``;
 - ``lambda_i' = grad_x phi_i - A^T lambda_i``, ``lambda_i(T) = -grad_x g_i(x(T))``;
 - ``u_i = clip(lambda_i[v_i] / 2, u_min, u_max)``;
-- ``phi_i(x) = b s(d_i, theta_i) s(d_-i, 1)`` with
+- ``phi_i(x) = b s(d_i, theta_i) s(d_-i, 1)`` (or, with ``penalty="shared"``, the
+  authors' ``phi_1 = phi_2 = b s(d_1, theta_1) s(d_2, theta_2)``) with
   ``s(d, th) = sigmoid(gamma (d - R/2 + th W/2)) sigmoid(-gamma (d - (R+W)/2 - L))``.
 
 Index map of ``y``::
@@ -105,9 +106,11 @@ class IntersectionParams:
     - `b`: collision-penalty magnitude.
     - `gamma`: sigmoid sharpness [1/m].
     - `theta`: per-player safety-buffer factor ``(theta_1, theta_2)``; player ``i``'s own
-      factor ``s(d_i, theta_i)`` uses ``theta_i``, the other player's factor uses 1.
+      factor ``s(d_i, theta_i)`` uses ``theta_i``; the other player's factor uses 1
+      (``penalty="per_player"``) or ``theta_{-i}`` (``penalty="shared"``: both players pay
+      ``b s(d_1, theta_1) s(d_2, theta_2)``).
     - `alpha`: terminal reward per metre travelled.
-    - `vbar`: target terminal speed [m/s].
+    - `vbar`: target terminal speed [m/s], one for both players or ``(vbar_1, vbar_2)``.
     - `T`: final time [s].
     - `u_min`, `u_max`: acceleration bounds [m/s^2].
     """
@@ -119,10 +122,38 @@ class IntersectionParams:
     gamma: float = 5.0
     theta: tuple[float, float] = (5.0, 5.0)
     alpha: float = 1e-6
-    vbar: float = 18.0
+    vbar: float | tuple[float, float] = 18.0
     T: float = 3.0
     u_min: float = -5.0
     u_max: float = 10.0
+    penalty: str = "per_player"
+
+    def target_speeds(self) -> tuple[float, float]:
+        """``(vbar_1, vbar_2)``."""
+        v = np.broadcast_to(np.asarray(self.vbar, dtype=float), (2,))
+        return float(v[0]), float(v[1])
+
+
+def params_of(game: Any) -> IntersectionParams:
+    """The parameters of a two-player `nash_jax.IntersectionGame`, read off its fields
+    (duck-typed: nothing of the JAX side is imported), so that both sides solve one game.
+
+    **Raises:** `ValueError` for a game this oracle cannot express (not two players, or
+    control bounds that differ between the players).
+    """
+    lo, hi = np.asarray(game.control_lower), np.asarray(game.control_upper)
+    if game.n_players != 2:
+        raise ValueError(f"the scipy reference solves two-player games, got {game.n_players}")
+    if not (np.all(lo == lo[0]) and np.all(hi == hi[0])):
+        raise ValueError("the scipy reference needs the same control bounds for both players")
+    theta = np.asarray(game.theta, dtype=float)
+    vbar = np.broadcast_to(np.asarray(game.vbar, dtype=float), (2,))
+    return IntersectionParams(
+        R=float(game.R), L=float(game.L), W=float(game.W), b=float(game.b),
+        gamma=float(game.gamma), theta=(float(theta[0]), float(theta[1])),
+        alpha=float(game.alpha), vbar=(float(vbar[0]), float(vbar[1])), T=float(game.horizon),
+        u_min=float(lo[0]), u_max=float(hi[0]), penalty=str(getattr(game, "penalty", "per_player")),
+    )  # fmt: skip
 
 
 # ---------------------------------------------------------------------------------------
@@ -153,12 +184,13 @@ def _penalty_parts(x: np.ndarray, p: IntersectionParams) -> dict[str, np.ndarray
     ``''``, ``'_d'``, ``'_dd'`` for the value, first and second derivative.
     """
     d1, d2 = x[0], x[2]
+    shared = p.penalty == "shared"
     out: dict[str, np.ndarray] = {}
     for name, d, th in (
         ("o1", d1, p.theta[0]),
-        ("c2", d2, 1.0),
+        ("c2", d2, p.theta[1] if shared else 1.0),
         ("o2", d2, p.theta[1]),
-        ("c1", d1, 1.0),
+        ("c1", d1, p.theta[0] if shared else 1.0),
     ):
         s, ds, d2s = _s_and_derivatives(d, th, p)
         out[name], out[name + "_d"], out[name + "_dd"] = s, ds, d2s
@@ -221,10 +253,11 @@ def terminal_cost(x_T: np.ndarray, params: IntersectionParams = IntersectionPara
     **Returns:** array of shape ``(2,)`` or ``(2, m)``.
     """
     x_T = np.asarray(x_T, dtype=float)
+    vbar1, vbar2 = params.target_speeds()
     return np.stack(
         [
-            -params.alpha * x_T[0] + (x_T[1] - params.vbar) ** 2,
-            -params.alpha * x_T[2] + (x_T[3] - params.vbar) ** 2,
+            -params.alpha * x_T[0] + (x_T[1] - vbar1) ** 2,
+            -params.alpha * x_T[2] + (x_T[3] - vbar2) ** 2,
         ]
     )
 
@@ -320,16 +353,17 @@ def bc_residual(
     **Returns:** residual of shape ``(12,)``.
     """
     p = params
+    vbar1, vbar2 = p.target_speeds()
     r = np.empty(_N_Y)
     r[0:4] = ya[0:4] - x0
     r[4] = yb[4] - p.alpha
-    r[5] = yb[5] + 2.0 * (yb[1] - p.vbar)
+    r[5] = yb[5] + 2.0 * (yb[1] - vbar1)
     r[6] = yb[6]
     r[7] = yb[7]
     r[8] = yb[8]
     r[9] = yb[9]
     r[10] = yb[10] - p.alpha
-    r[11] = yb[11] + 2.0 * (yb[3] - p.vbar)
+    r[11] = yb[11] + 2.0 * (yb[3] - vbar2)
     return r
 
 
@@ -499,14 +533,15 @@ def lq_closed_form(
     k = params.alpha / 2.0
     out = np.empty(2)
     for i, (d0, v0) in enumerate(((x0[0], x0[1]), (x0[2], x0[3]))):
-        v_T = (v0 + tau * params.vbar + params.alpha * tau**2 / 4.0) / (1.0 + tau)
-        c = -(v_T - params.vbar)  # u(t) = c + k (T - t)
+        vbar = params.target_speeds()[i]
+        v_T = (v0 + tau * vbar + params.alpha * tau**2 / 4.0) / (1.0 + tau)
+        c = -(v_T - vbar)  # u(t) = c + k (T - t)
         u_ends = np.array([c, c + k * tau])
         if np.any(u_ends <= params.u_min) or np.any(u_ends >= params.u_max):
             raise ValueError("closed form invalid: the control reaches its bounds")
         effort = c**2 * tau + c * k * tau**2 + k**2 * tau**3 / 3.0
         d_T = d0 + v0 * tau + c * tau**2 / 2.0 + k * tau**3 / 3.0
-        out[i] = effort - params.alpha * d_T + (v_T - params.vbar) ** 2
+        out[i] = effort - params.alpha * d_T + (v_T - vbar) ** 2
     return out
 
 

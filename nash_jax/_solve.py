@@ -1,5 +1,6 @@
 """`nash_jax.solve`: batched multi-start multiple shooting for open-loop Nash equilibria."""
 
+import dataclasses
 from collections.abc import Callable
 
 import equinox as eqx
@@ -10,7 +11,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from jaxtyping import ArrayLike, Float
 
 from ._devices import DEVICE_AXIS, device_mesh, map_device_blocks, map_over_devices
-from ._equilibria import Equilibria
+from ._equilibria import Equilibria, GuessStatus
 from ._game import AbstractGame
 from ._guesses import constant_control_guess
 from ._integrate import segment_trajectory, unpack
@@ -44,10 +45,24 @@ class SolverOptions(eqx.Module):
     - `stall_iterations`, `stall_factor`: a guess whose residual has not fallen
       `stall_factor`-fold over its last `stall_iterations` Newton iterations (checked after
       each round, so a multiple of `round_iterations`) is stopped as stalled once another
-      guess of its state (same tier) has converged; `None` turns this off. Guesses of a
-      state run side by side (they enter the batch together) whenever a tier's guesses
-      fit in `batch_size`, so the rule does not depend on the schedule; where they do not
-      fit, it is off for that state's tier.
+      guess of its state (same tier) has converged; `None` (the default) turns this off:
+      the slow guess is often the one heading for a lower equilibrium (docs/SOLVER.md,
+      "The search"). Guesses of a state run side by side (they enter the batch together)
+      whenever a tier's guesses fit in `batch_size`, so the rule does not depend on the
+      schedule; where they do not fit, it is off for that state's tier.
+    - `min_converged`: a later guess tier runs for every state with fewer than this many
+      converged starts so far (`1`: only where none converged). One converged guess is
+      no evidence that a lower equilibrium does not exist.
+    - `neighbours`, `neighbour_passes`: after the guesses (and the continuation), each
+      state with fewer than `min_converged` converged starts is started from the
+      equilibria of its `neighbours` nearest states of the batch (same `t0`), for up to
+      `neighbour_passes` passes (a pass after the first only from states the last pass
+      solved or improved). Equilibria move continuously with `x0` along a branch, so a
+      solved neighbour is a close start. `0` turns it off; a batch of one state has no
+      neighbours. Each pass adds `neighbours` columns to the `guess_*` outputs.
+    - `continuation`: run the guesses on the easiest of `game.continuation()` and carry
+      every converged start through the others to the game (e.g. the intersection game's
+      penalty sharpness, from `gamma = 5` up); `False` solves the game directly.
     """
 
     num_segments: int = eqx.field(static=True, default=30)
@@ -61,8 +76,12 @@ class SolverOptions(eqx.Module):
         static=True, default=(1.0, 0.5, 0.25, 0.125, 0.0625)
     )
     tol: float = eqx.field(static=True, default=1e-6)
-    stall_iterations: int | None = eqx.field(static=True, default=10)
+    stall_iterations: int | None = eqx.field(static=True, default=None)
     stall_factor: float = eqx.field(static=True, default=10.0)
+    min_converged: int = eqx.field(static=True, default=1)
+    neighbours: int = eqx.field(static=True, default=4)
+    neighbour_passes: int = eqx.field(static=True, default=2)
+    continuation: bool = eqx.field(static=True, default=True)
 
     def __check_init__(self):
         if self.num_segments < 1 or self.steps_per_segment < 1:
@@ -93,6 +112,10 @@ class SolverOptions(eqx.Module):
             )
         if not self.stall_factor > 1:
             raise ValueError(f"SolverOptions: `stall_factor` must be > 1, got {self.stall_factor}")
+        for name in ("min_converged", "neighbours", "neighbour_passes"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                raise ValueError(f"SolverOptions: `{name}` must be an integer >= 0, got {value!r}")
 
     @property
     def search_steps(self) -> int:
@@ -347,10 +370,11 @@ def _run_newton(game, options, active, mesh, x0, t0, y, slots, progress, states,
     lanes are packed at the front of every device's block, so once fewer lanes are left
     than slots the round runs only their chunks (`_newton_round`): an idle slot costs
     nothing, where a vmapped program would compute it like a live one. Returns the final
-    unknowns and iteration counts of all lanes."""
+    unknowns, iteration counts and `GuessStatus` (of the search system) of all lanes."""
     total = x0.shape[0]
     y = jax.tree.map(np.array, y)
     iterations = np.zeros(total, dtype=np.int64)
+    status = np.full(total, GuessStatus.NOT_RUN, dtype=np.int8)
     states = np.asarray(states)
     pending = list(range(total))[::-1]
     left = np.bincount(states)  # lanes of each state not yet admitted
@@ -394,17 +418,26 @@ def _run_newton(game, options, active, mesh, x0, t0, y, slots, progress, states,
         history[ids, rounds[ids]] = residual[slot]
         rounds[ids] += 1
         solved[states[ids[converged[slot]]]] = True
-        retire = stopped[slot] | (iterations[ids] >= options.max_iterations)
+        # a live lane that took no step entered with non-finite unknowns (optimistix's
+        # loop stops such an iterate without a step, and without a divergence flag)
+        diverged = (stopped[slot] & ~converged[slot]) | (steps[slot] == 0)
+        retire = diverged | converged[slot] | (iterations[ids] >= options.max_iterations)
+        status[ids] = np.where(
+            converged[slot], GuessStatus.CONVERGED,
+            np.where(diverged, GuessStatus.DIVERGED, GuessStatus.MAX_ITERATIONS),
+        )  # fmt: skip
         if window is not None:
             r = rounds[ids] - 1
             earlier = history[ids, np.maximum(r - window, 0)]
             stalled = (r >= window) & ~(history[ids, r] * options.stall_factor <= earlier)
-            retire |= stalled & solved[states[ids]] & side_by_side[states[ids]]
+            stalled &= solved[states[ids]] & side_by_side[states[ids]] & ~retire
+            status[ids[stalled]] = GuessStatus.STALLED
+            retire |= stalled
         running = ids[~retire].tolist()
         finished += int(np.sum(retire))
         if progress is not None:
             progress(finished, total)
-    return y, iterations
+    return y, iterations, status
 
 
 def _check_inputs(game: AbstractGame, x0, t0, guesses):
@@ -462,22 +495,27 @@ def solve(
     """Open-loop Nash equilibria of `game` from each initial state, by batched multi-start
     multiple shooting.
 
-    Every (state, guess) pair is one lane of a compiled, vmapped program: diffrax integrates
-    the Pontryagin BVP on each segment (RK4, fixed steps, forward-mode Jacobians), a
-    step-limited Newton (the steps of `ShootingNewton`, an `optimistix` root finder, run
-    on whole blocks of lanes by `nash_jax._batched_newton.newton_block`) solves the
-    condensed shooting system on a coarser grid, plain Newton steps refine the converged
-    lanes on the returned one (`SolverOptions`), and per state the converged guess with
-    the lowest `sum_i V_i` is kept. Enables float64 (`jax_enable_x64`).
+    Every (state, start) pair is one lane of a compiled, vmapped program: diffrax
+    integrates the Pontryagin BVP on each segment (RK4, fixed steps, forward-mode
+    Jacobians), a step-limited Newton (the steps of `ShootingNewton`, an `optimistix` root
+    finder, run on whole blocks of lanes by `nash_jax._batched_newton.newton_block`) solves
+    the condensed shooting system on a coarser grid, plain Newton steps refine the
+    converged lanes on the returned one (`SolverOptions`), and per state the converged
+    start with the lowest `sum_i V_i` is kept. The starts (docs/SOLVER.md, "The search"):
+    the guesses, in tiers, on the easiest game of `game.continuation()`; every converged
+    one carried through the continuation to `game`; then, for states still unsolved, the
+    equilibria of their nearest states. Warm starts run Newton on the returned grid
+    directly. Enables float64 (`jax_enable_x64`).
 
     **Arguments:**
     - `game`: the game, e.g. `nash_jax.intersection()`.
     - `x0`: initial states `(N, n)` or one state `(n,)`.
     - `t0`: initial time(s) in `[0, T)`, a scalar or `(N,)`; the game is played on `[t0, T]`.
     - `guesses`: constant controls `(G, P)` to start Newton from, or a sequence of such
-      tiers: a later tier runs only for the states no earlier tier solved. Default
-      `game.guess_controls()`. The `guess_*` outputs index the tiers' rows in order;
-      guesses never run have `guess_iterations == 0`.
+      tiers: a later tier runs only for the states with fewer than
+      `options.min_converged` converged starts. Default `game.guess_controls()`. The
+      `guess_*` outputs index the tiers' rows in order, then the warm starts; starts never
+      run have `guess_iterations == 0` and `GuessStatus.NOT_RUN`.
     - `options`: `SolverOptions` (segments, RK4 steps, iterations, step limit, tolerance).
     - `batch_size`: lanes (state x guess pairs) per compiled Newton round; `None` for all
       lanes at once. Lanes are continuously batched: every `round_iterations` iterations,
@@ -493,7 +531,8 @@ def solve(
 
     **Returns:** an `Equilibria` with a leading axis of `N` (also for one state).
 
-    **Raises:** `ValueError` for a wrong shape, a non-finite entry, or `t0` outside `[0, T)`.
+    **Raises:** `ValueError` for a wrong shape, a non-finite entry, `t0` outside `[0, T)`,
+    or a `game.continuation()` whose games differ from `game` in structure.
     """
     enable_x64()
     if batch_size is not None and (
@@ -502,63 +541,111 @@ def solve(
         raise ValueError(f"solve: `batch_size` must be None or an integer >= 1, got {batch_size!r}")
     x0, t0, tiers = _check_inputs(game, x0, t0, guesses)
     game = float64_game(game)
+    levels = _continuation_levels(game, options)
     guesses = np.concatenate(tiers)
     N, G = x0.shape[0], guesses.shape[0]
-    # lanes: state-major, guess-minor
-    lane_x0 = np.repeat(x0, G, axis=0)
-    lane_t0 = np.repeat(t0, G)
-    lane_u = np.tile(guesses, (N, 1))
-    # slots: enough for the first tier; later (smaller) tiers queue through them
+    k = options.neighbours
+    S = G + k * options.neighbour_passes  # starts per state: cold guesses, then warm ones
+    # slots: enough for the first tier; later (smaller) stages queue through them
     slots = _bucket(N * tiers[0].shape[0], batch_size)
     mesh = device_mesh()
     slots = _round_up(slots, mesh)  # every device gets as many lanes
     active = active_components(game)
     sparsity = jacobian_sparsity(game, active)
-    y = None
-    ok = np.zeros((N, G), dtype=bool)
-    values = np.full((N, G, game.n_players), np.nan)
-    residual = np.full((N, G), np.inf)
-    iterations = np.zeros((N, G), dtype=np.int64)
+    starts = _Starts(N, S, game.n_players)
+
+    fine = dataclasses.replace(options, search_steps_per_segment=None)
+
+    def newton(level, opts, rows, y0):
+        """Newton from `y0` for the states `rows` of `level`, refined and evaluated on the
+        returned discretisation: unknowns, values, residuals, iterations, `GuessStatus`."""
+        args = (x0[rows], t0[rows])
+        y, its, status = _run_newton(
+            level, opts, active, mesh, *args, y0, slots, progress, rows, sparsity
+        )
+        y, v, r = _map_batches(
+            lambda a, b, c, v: _evaluate(level, opts, active, mesh, a, b, c, v, sparsity),
+            slots, mesh, *args, y, valid=True,
+        )  # fmt: skip
+        # converged: the residual at the final unknowns is below tol (whether or not
+        # Newton saw it before its last step)
+        ok = (r < options.tol) & np.all(np.isfinite(v), axis=-1)
+        status = np.where(
+            ok, GuessStatus.CONVERGED,
+            np.where(status == GuessStatus.CONVERGED, GuessStatus.UNREFINED, status),
+        )  # fmt: skip
+        return y, v, r, its, status, ok
+
+    def run(level, lanes, y0, warm=False):
+        """Newton from `y0` on the lanes `lanes` (flat `state * S + start`) of `level`.
+        Cold starts search on the coarser search system; a lane that converged there but
+        not after the refinement (a penalty too sharp for the search grid) goes on with
+        the globalised Newton on the returned system itself. Warm starts (`warm`: close
+        to a root) run on the returned system from the start."""
+        rows = lanes // S
+        y, v, r, its, status, ok = newton(level, fine if warm else options, rows, y0)
+        again = np.flatnonzero(status == GuessStatus.UNREFINED)
+        if again.size and not warm and options.search_steps < options.steps_per_segment:
+            out = newton(level, fine, rows[again], _take(y, again))
+            _put(y, again, out[0])
+            v[again], r[again], status[again], ok[again] = out[1], out[2], out[4], out[5]
+            its[again] += out[3]
+        starts.record(lanes, y, v, r, its, status, ok)
+
+    # 1. cold starts on the easiest game: a later tier runs for every state with fewer
+    # than `min_converged` converged starts
     first = 0
     for tier in tiers:
         cols = np.arange(first, first + tier.shape[0])
         first += tier.shape[0]
-        todo = np.flatnonzero(~ok.any(axis=1))  # states no earlier tier solved
+        todo = np.flatnonzero(starts.ok[:, :G].sum(axis=1) < options.min_converged)
         if todo.size == 0:
             break
-        lanes = (todo[:, None] * G + cols[None, :]).reshape(-1)
-        rows, c = np.divmod(lanes, G)  # each lane's state and guess
-        args = (lane_x0[lanes], lane_t0[lanes])
-        y_tier = _map_batches(
-            lambda a, b, c: _initial_unknowns(game, options, active, mesh, a, b, c),
-            slots, mesh, *args, lane_u[lanes],
+        lanes = (todo[:, None] * S + cols[None, :]).reshape(-1)
+        rows, c = np.divmod(lanes, S)
+        y0 = _map_batches(
+            lambda a, b, c: _initial_unknowns(levels[0], options, active, mesh, a, b, c),
+            slots, mesh, x0[rows], t0[rows], guesses[c],
         )  # fmt: skip
-        y_tier, its = _run_newton(
-            game, options, active, mesh, *args, y_tier, slots, progress, rows, sparsity
-        )
-        y_tier, v, r = _map_batches(
-            lambda a, b, c, v: _evaluate(game, options, active, mesh, a, b, c, v, sparsity),
-            slots, mesh, *args, y_tier, valid=True,
-        )  # fmt: skip
-        if y is None:
-            y = jax.tree.map(lambda a: np.zeros((N * G, *a.shape[1:]), a.dtype), y_tier)
-        _put(y, lanes, y_tier)
-        values[rows, c] = v
-        residual[rows, c] = r
-        iterations[rows, c] = its
-        # converged: the residual at the final unknowns is below tol (whether or not
-        # Newton saw it before its last step)
-        ok[rows, c] = (r < options.tol) & np.all(np.isfinite(v), axis=-1)
-    total = np.where(ok, values.sum(-1), np.inf)
-    converged = ok.any(axis=1)
-    best = np.where(converged, np.argmin(total, axis=1), np.argmin(residual, axis=1))
-    y_best = _take(y, np.arange(N) * G + best)
+        run(levels[0], lanes, y0)
+    # 2. continuation: every converged start carried through the harder games
+    for level in levels[1:]:
+        lanes = np.flatnonzero(starts.ok.reshape(-1))
+        if lanes.size:
+            run(level, lanes, _take(starts.y, lanes), warm=True)
+    # 3. warm starts from the equilibria of the nearest states, for the states that still
+    # have fewer than `min_converged` converged starts, while that solves or improves any
+    if k and N > 1:
+        near = _nearest_states(x0, t0, k)
+        changed = np.ones(N, bool)
+        for p in range(options.neighbour_passes):
+            best, total = starts.best()
+            need = starts.ok.sum(axis=1) < options.min_converged
+            src = near
+            use = need[:, None] & (src >= 0) & np.isfinite(total)[src] & changed[src]
+            # not back from a state whose own winner came from this one
+            use &= starts.source[src, best[src]] != np.arange(N)[:, None]
+            i, j = np.nonzero(use)
+            if i.size == 0:
+                break
+            cols = G + p * k + j
+            lanes = i * S + cols
+            starts.source[i, cols] = src[i, j]
+            run(game, lanes, _take(starts.y, src[i, j] * S + best[src[i, j]]), warm=True)
+            _, after = starts.best()
+            with np.errstate(invalid="ignore"):  # inf - inf where still unsolved
+                changed = after < total - 1e-9 * np.abs(total)
+    best, total = starts.best()
+    converged = np.isfinite(total)
+    best = np.where(converged, best, np.argmin(starts.residual, axis=1))
+    y_best = _take(starts.y, np.arange(N) * S + best)
     ts, states, costates, controls, dense_values, res = _map_batches(
         lambda a, b, c: _dense(game, options, active, mesh, a, b, c),
         _round_up(min(slots, _bucket(N, batch_size)), mesh), mesh, x0, t0, y_best,
     )  # fmt: skip
     # the full system must hold too (this also guards the active-component detection)
     converged = converged & (res < options.tol)
+    distinct = starts.distinct()
     # values of the returned (full-system) solution
     best_values = np.where(converged[:, None], dense_values, np.nan)
     eq = Equilibria(
@@ -572,9 +659,111 @@ def solve(
         states=states,
         costates=costates,
         controls=controls,
-        guess_values=np.where(ok[..., None], values, np.nan),
-        guess_converged=ok,
-        guess_residual=residual,
-        guess_iterations=iterations,
+        distinct=np.where(converged, distinct, 0),
+        confident=converged & (starts.ok.sum(axis=1) >= 2),
+        guess_values=np.where(starts.ok[..., None], starts.values, np.nan),
+        guess_converged=starts.ok,
+        guess_residual=starts.residual,
+        guess_iterations=starts.iterations,
+        guess_status=starts.status,
+        guess_source=starts.source,
     )
     return jax.tree.map(jnp.asarray, eq)
+
+
+DISTINCT_RTOL = 1e-6
+"""Two converged starts of a state found the same equilibrium when their `V_1 + ... + V_P`
+agree to this relative tolerance (their residuals are far below it)."""
+
+
+class _Starts:
+    """Per (state, start) results of a search, on the host: the latest unknowns, values,
+    residual, status of every start, its Newton iterations summed over the stages it ran
+    in, and the state whose equilibrium seeded it (-1: a cold guess)."""
+
+    def __init__(self, N: int, S: int, P: int):
+        self.N, self.S = N, S
+        self.y = None
+        self.ok = np.zeros((N, S), dtype=bool)
+        self.values = np.full((N, S, P), np.nan)
+        self.residual = np.full((N, S), np.inf)
+        self.iterations = np.zeros((N, S), dtype=np.int64)
+        self.status = np.full((N, S), GuessStatus.NOT_RUN, dtype=np.int8)
+        self.source = np.full((N, S), -1, dtype=np.int64)
+
+    def record(self, lanes, y, values, residual, iterations, status, ok):
+        if self.y is None:
+            self.y = jax.tree.map(lambda a: np.zeros((self.N * self.S, *a.shape[1:]), a.dtype), y)
+        _put(self.y, lanes, y)
+        rows, c = np.divmod(lanes, self.S)
+        self.values[rows, c] = values
+        self.residual[rows, c] = residual
+        self.iterations[rows, c] += iterations
+        self.status[rows, c] = status
+        self.ok[rows, c] = ok
+
+    def totals(self):
+        return np.where(self.ok, self.values.sum(-1), np.inf)
+
+    def best(self):
+        """Each state's converged start of the lowest `sum_i V_i` (0 where none) and that
+        sum (`inf` where none)."""
+        totals = self.totals()
+        best = np.argmin(totals, axis=1)
+        return best, totals[np.arange(self.N), best]
+
+    def distinct(self):
+        """Per state: the number of distinct converged equilibria (`DISTINCT_RTOL`)."""
+        return distinct_equilibria(self.totals())
+
+
+def distinct_equilibria(totals: np.ndarray) -> np.ndarray:
+    """Per state, the number of distinct sums `V_1 + ... + V_P` (`DISTINCT_RTOL`) among
+    its starts' `totals (N, S)` (`inf` for a start that did not converge)."""
+    totals = np.sort(totals, axis=1)
+    finite = np.isfinite(totals)
+    scale = np.maximum(np.abs(totals[:, :-1]), 1.0)
+    with np.errstate(invalid="ignore"):  # inf - inf past the converged ones
+        gaps = (np.diff(totals, axis=1) > DISTINCT_RTOL * scale) & finite[:, 1:]
+    return np.where(finite[:, 0], 1 + gaps.sum(axis=1), 0)
+
+
+def _continuation_levels(game: AbstractGame, options: SolverOptions) -> tuple[AbstractGame, ...]:
+    """`game.continuation()` then `game` (just `game` with `options.continuation` off),
+    each checked to share `game`'s structure (so one set of compiled programs serves)."""
+    if not options.continuation:
+        return (game,)
+    levels = tuple(float64_game(g) for g in game.continuation()) + (game,)
+    structure = jax.tree.structure(game)
+    for level in levels[:-1]:
+        same = type(level) is type(game) and jax.tree.structure(level) == structure
+        if not same or any(
+            np.shape(a) != np.shape(b) for a, b in zip(jax.tree.leaves(level), jax.tree.leaves(game))
+        ):
+            raise ValueError(
+                f"solve: {type(game).__name__}.continuation() must return games of the same "
+                "class, static fields and array shapes as the game itself"
+            )
+    return levels
+
+
+def _nearest_states(x0: np.ndarray, t0: np.ndarray, k: int) -> np.ndarray:
+    """The `k` nearest other states of each state with the same `t0` (Euclidean, each
+    coordinate scaled by its range over the batch), `(N, k)`; -1 where there are fewer."""
+    from scipy.spatial import cKDTree
+
+    N = x0.shape[0]
+    span = np.ptp(x0, axis=0)
+    z = x0 / np.where(span > 0, span, 1.0)
+    out = np.full((N, k), -1, dtype=np.int64)
+    for t in np.unique(t0):
+        idx = np.flatnonzero(t0 == t)
+        m = min(k, idx.size - 1)
+        if m < 1:
+            continue
+        _, j = cKDTree(z[idx]).query(z[idx], k=m + 1)
+        j = j.reshape(idx.size, m + 1)
+        # drop the state itself (not always first where states repeat)
+        order = np.argsort(j == np.arange(idx.size)[:, None], axis=1, kind="stable")
+        out[idx, :m] = idx[np.take_along_axis(j, order, axis=1)[:, :m]]
+    return out

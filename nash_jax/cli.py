@@ -219,7 +219,8 @@ def _solve(args: argparse.Namespace) -> int:
     if not 0.0 <= args.t0 < T:
         raise _UsageError(f"--t0 must lie in [0, T) = [0, {T:g}), got {args.t0:g}")
     options = nash_jax.SolverOptions()
-    guesses = np.concatenate([np.asarray(t) for t in game.guess_controls()])
+    tiers = game.guess_controls()
+    guesses = np.concatenate([np.asarray(t) for t in tiers])
     x0 = nash_jax.latin_hypercube(game, args.n, seed=args.seed)
     print(
         f"nash-jax solve: {args.n} Latin-hypercube states of X0 (seed {args.seed}), "
@@ -229,7 +230,7 @@ def _solve(args: argparse.Namespace) -> int:
 
     progress = _Progress(args.n, enabled=not args.no_progress)
     try:
-        eq = nash_jax.solve(game, x0, args.t0, guesses=guesses, options=options,
+        eq = nash_jax.solve(game, x0, args.t0, guesses=tiers, options=options,
                             batch_size=args.batch_size, progress=progress)  # fmt: skip
         progress.finish()
     finally:
@@ -251,6 +252,26 @@ def _solve(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def search_summary(eq) -> str:
+    """Two lines on how the search went: converged states found by a single start (not
+    `confident`), distinct equilibria per state, and every start's `GuessStatus`."""
+    from ._equilibria import GuessStatus
+
+    converged = np.asarray(eq.converged, dtype=bool)
+    doubtful = int(np.sum(converged & ~np.asarray(eq.confident, dtype=bool)))
+    distinct = np.asarray(eq.distinct)[converged]
+    status = np.asarray(eq.guess_status).reshape(-1)
+    counts = ", ".join(
+        f"{s.name.lower()} {int(np.sum(status == s))}" for s in GuessStatus if s != GuessStatus.NOT_RUN
+    )
+    mean = f"{distinct.mean():.2f}" if distinct.size else "n/a"
+    return (
+        f"single-start (not confident): {doubtful}; distinct equilibria per converged state: "
+        f"mean {mean}, max {int(distinct.max()) if distinct.size else 0}\n"
+        f"starts: {counts} (not run {int(np.sum(status == GuessStatus.NOT_RUN))})"
+    )
+
+
 def _print_summary(eq, wall: float, first: float | None, out: Path) -> None:
     converged = np.asarray(eq.converged, dtype=bool)
     x0 = np.asarray(eq.x0)
@@ -261,6 +282,7 @@ def _print_summary(eq, wall: float, first: float | None, out: Path) -> None:
     for k in np.flatnonzero(~converged):
         state = ", ".join(f"{a:.4f}" for a in x0[k])
         print(f"  state {k}: x0 = ({state}), residual {float(eq.residual[k]):.2e}")
+    print(search_summary(eq))
     if n_ok:
         print(f"mean V1+V2 over converged states: {float(total[converged].mean()):.4f}")
     else:

@@ -14,6 +14,8 @@ from nash_jax.cli import main
 
 N = 4
 G = 7  # the intersection game's default guesses
+OPTIONS = nash_jax.SolverOptions()
+S = G + OPTIONS.neighbours * OPTIONS.neighbour_passes  # starts: the guesses, then warm ones
 P, n = 2, 4
 
 
@@ -31,8 +33,9 @@ def test_solve_writes_all_fields(solved, capsys):
     shapes = {
         "x0": (N, n), "t0": (N,), "values": (N, P), "converged": (N,), "residual": (N,),
         "guess": (N,), "ts": (N, K), "states": (N, K, n), "costates": (N, K, P, n),
-        "controls": (N, K, P), "guess_values": (N, G, P), "guess_converged": (N, G),
-        "guess_residual": (N, G), "guess_iterations": (N, G), "guesses": (G, P),
+        "controls": (N, K, P), "guess_values": (N, S, P), "guess_converged": (N, S),
+        "guess_residual": (N, S), "guess_iterations": (N, S), "guesses": (G, P),
+        "distinct": (N,), "confident": (N,), "guess_status": (N, S), "guess_source": (N, S),
     }  # fmt: skip
     assert set(FIELDS) <= set(shapes)
     for name, shape in shapes.items():
@@ -232,6 +235,8 @@ def _fake_figure_solve(game, x0, t0=0.0, **kwargs):
         costates=costates, controls=np.clip(lam_v / 2, -5, 10),
         guess_values=np.zeros((N, 1, 2)), guess_converged=np.ones((N, 1), bool),
         guess_residual=np.zeros((N, 1)), guess_iterations=np.ones((N, 1), int),
+        distinct=np.ones(N, int), confident=np.ones(N, bool),
+        guess_status=np.zeros((N, 1), np.int8), guess_source=np.full((N, 1), -1),
     )  # fmt: skip
 
 
@@ -277,3 +282,40 @@ def test_plot_dataset_bad_arguments_exit_2(dataset, extra, tmp_path, monkeypatch
     assert not list(tmp_path.iterdir())
     assert main(["plot", "--dataset", str(tmp_path / "missing"), "--out", "o"]) == 2
     assert main(["plot", "eq.npz", "--grid", "3"]) == 2
+
+
+def test_search_summary_counts_every_start(solved):
+    """The summary `nash-jax solve` prints counts the single-start states and every
+    start's status as the saved arrays hold them."""
+    from nash_jax.cli import search_summary
+
+    eq, _ = load_equilibria(solved)
+    text = search_summary(eq)
+    single = int(np.sum(np.asarray(eq.converged) & ~np.asarray(eq.confident)))
+    assert f"single-start (not confident): {single};" in text
+    status = np.asarray(eq.guess_status)
+    assert f"converged {int(np.sum(status == 0))}," in text
+    assert f"(not run {int(np.sum(status == 5))})" in text
+    assert int(np.sum(status == 0)) == int(np.asarray(eq.guess_converged).sum())
+
+
+def test_files_without_the_search_fields_load_with_them_derived(solved, tmp_path):
+    """An `.npz` written before `distinct`, `confident`, `guess_status` and `guess_source`
+    existed loads, with them derived from the per-guess arrays: the same counts, statuses
+    CONVERGED / NOT_RUN where the saved ones say so, no warm-start source."""
+    from nash_jax._io import SEARCH_FIELDS
+
+    old = tmp_path / "old.npz"
+    with np.load(solved, allow_pickle=False) as data:
+        np.savez(old, **{k: data[k] for k in data.files if k not in SEARCH_FIELDS})
+    new, _ = load_equilibria(solved)
+    eq, _ = load_equilibria(old)
+    np.testing.assert_array_equal(eq.distinct, new.distinct)
+    np.testing.assert_array_equal(eq.confident, new.confident)
+    for s in (nash_jax.GuessStatus.CONVERGED, nash_jax.GuessStatus.NOT_RUN):
+        np.testing.assert_array_equal(eq.guess_status == s, new.guess_status == s)
+    assert np.all(eq.guess_source == -1)
+    with np.load(solved, allow_pickle=False) as data:
+        np.savez(old, **{k: data[k] for k in data.files if k != "distinct"})
+    with pytest.raises(ValueError, match="distinct"):
+        load_equilibria(old)

@@ -57,7 +57,9 @@ def fake_solve(game, x0, t0=0.0, **kwargs):
         guess=np.zeros(N, int), ts=ts, states=states, costates=costates,
         controls=np.clip(lam_v / 2, -5, 10), guess_values=np.zeros((N, G, 2)),
         guess_converged=np.ones((N, G), bool), guess_residual=np.zeros((N, G)),
-        guess_iterations=np.ones((N, G), int),
+        guess_iterations=np.ones((N, G), int), distinct=converged.astype(int),
+        confident=converged, guess_status=np.zeros((N, G), np.int8),
+        guess_source=np.full((N, G), -1),
     )  # fmt: skip
 
 

@@ -53,12 +53,15 @@ def test_defaults_equal_spec() -> None:
     assert g.n_players == 2 and g.state_dim == 4
     assert g.player_states == ((0, 1), (2, 3))
     assert g.control_law == "quadratic"
-    for name in ("R", "L", "W", "b", "gamma", "alpha", "vbar"):
+    for name in ("R", "L", "W", "b", "gamma", "alpha"):
         val = getattr(g, name)
         assert val.shape == () and val.dtype == jnp.float64, name
         assert float(val) == SPEC[name], name
     assert float(g.horizon) == 3.0
+    assert g.penalty == "per_player"
     np.testing.assert_array_equal(g.theta, [5.0, 5.0])
+    np.testing.assert_array_equal(g.vbar, [SPEC["vbar"]] * 2)
+    assert g.vbar.dtype == jnp.float64
     np.testing.assert_array_equal(g.control_lower, [-5.0, -5.0])
     np.testing.assert_array_equal(g.control_upper, [10.0, 10.0])
     for arr in (g.theta, g.control_lower, g.control_upper, g.horizon):
@@ -94,18 +97,20 @@ def test_overrides_scalar_and_per_player() -> None:
     """Scalar overrides replace the default; per-player theta and bounds keep their order;
     a scalar theta / bound is broadcast to every player."""
     g = nash_jax.intersection(
-        R=80.0, L=4.0, W=2.0, b=50.0, gamma=2.0, alpha=0.1, vbar=20.0, T=2.5,
+        R=80.0, L=4.0, W=2.0, b=50.0, gamma=2.0, alpha=0.1, vbar=[20.0, 17.0], T=2.5,
         theta=[5.0, 1.0], u_min=[-3.0, -4.0], u_max=[4.0, 6.0],
     )  # fmt: skip
-    for name, want in dict(R=80.0, L=4.0, W=2.0, b=50.0, gamma=2.0, alpha=0.1, vbar=20.0).items():
+    for name, want in dict(R=80.0, L=4.0, W=2.0, b=50.0, gamma=2.0, alpha=0.1).items():
         assert float(getattr(g, name)) == want, name
     assert float(g.horizon) == 2.5
+    np.testing.assert_array_equal(g.vbar, [20.0, 17.0])
     np.testing.assert_array_equal(g.theta, [5.0, 1.0])
     np.testing.assert_array_equal(g.control_lower, [-3.0, -4.0])
     np.testing.assert_array_equal(g.control_upper, [4.0, 6.0])
 
-    g2 = nash_jax.intersection(theta=2.0, u_min=-1.0, u_max=1.0)
+    g2 = nash_jax.intersection(theta=2.0, u_min=-1.0, u_max=1.0, vbar=19.0)
     np.testing.assert_array_equal(g2.theta, [2.0, 2.0])
+    np.testing.assert_array_equal(g2.vbar, [19.0, 19.0])
     np.testing.assert_array_equal(g2.control_lower, [-1.0, -1.0])
     np.testing.assert_array_equal(g2.control_upper, [1.0, 1.0])
     # Untouched parameters keep their defaults.
@@ -152,6 +157,10 @@ def _field(name: str) -> str:
         (dict(u_min=10.0, u_max=10.0), "u_min"),
         (dict(u_min=11.0, u_max=10.0), "u_min"),
         (dict(u_min=[-5.0, 3.0], u_max=[10.0, 2.0]), "u_min"),
+        (dict(vbar=[18.0, 18.0, 18.0]), "vbar"),
+        (dict(vbar=[18.0, float("nan")]), "vbar"),
+        (dict(penalty="both"), "penalty"),
+        (dict(penalty=None), "penalty"),
     ],
 )
 def test_invalid_parameter_raises_naming_the_field(overrides: dict, field: str) -> None:
@@ -213,6 +222,69 @@ def test_collision_penalty_matches_spec_formula(theta) -> None:
     if min(theta) >= 1.0:
         centre = g.collision_penalty(jnp.array([36.5, 0.0, 36.5, 0.0]))
         np.testing.assert_allclose(centre, [1e4, 1e4], rtol=1e-4)
+
+
+@pytest.mark.parametrize("theta", [(5.0, 5.0), (1.0, 5.0), (1.0, 1.0)])
+def test_shared_penalty_is_the_authors_product(theta) -> None:
+    """`penalty="shared"`: both players pay b s(d_1, theta_1) s(d_2, theta_2) (the
+    authors' code); at theta = (1, 1) it equals the paper's per-player form, elsewhere
+    it does not."""
+    g = nash_jax.intersection(penalty="shared", theta=list(theta))
+    per_player = nash_jax.intersection(theta=list(theta))
+    for d1, d2 in _PENALTY_POINTS:
+        x = np.array([d1, 20.0, d2, 20.0])
+        want = SPEC["b"] * _s(d1, theta[0]) * _s(d2, theta[1])
+        np.testing.assert_allclose(g.collision_penalty(jnp.asarray(x)), [want, want], rtol=1e-12, atol=_PHI_ATOL)
+    x = jnp.array([34.0, 20.0, 36.5, 20.0])  # player 1 at the box edge, where theta acts
+    same = np.allclose(g.collision_penalty(x), per_player.collision_penalty(x), rtol=1e-9)
+    assert same == (theta == (1.0, 1.0))
+
+
+def test_shared_penalty_of_three_players_sums_the_pairs() -> None:
+    """Three players, shared form: each pays b sum_{i<j} s(d_i, theta_i) s(d_j, theta_j)."""
+    theta = (1.0, 5.0, 2.0)
+    g = nash_jax.intersection(3, penalty="shared", theta=list(theta))
+    d = np.array([35.0, 36.0, 37.5])
+    x = jnp.asarray(np.stack([d, np.full(3, 20.0)], axis=1).reshape(-1))
+    s = [_s(d[i], theta[i]) for i in range(3)]
+    want = SPEC["b"] * (s[0] * s[1] + s[0] * s[2] + s[1] * s[2])
+    np.testing.assert_allclose(g.collision_penalty(x), [want] * 3, rtol=1e-12)
+
+
+def test_continuation_doubles_gamma_from_five_up_to_the_game() -> None:
+    """`continuation()`: the same game at gamma = 5, 10, 20 below a target of 40 (nothing
+    else changed), none at the paper's gamma = 5 or below."""
+    g = nash_jax.intersection(gamma=40.0, theta=[1.0, 5.0], penalty="shared")
+    levels = g.continuation()
+    assert [float(h.gamma) for h in levels] == [5.0, 10.0, 20.0]
+    for h in levels:
+        assert h.penalty == "shared"
+        np.testing.assert_array_equal(h.theta, g.theta)
+        assert float(h.b) == float(g.b)
+    assert [float(h.gamma) for h in nash_jax.intersection(gamma=12.0).continuation()] == [5.0, 10.0]
+    assert nash_jax.intersection().continuation() == ()
+    assert nash_jax.intersection(gamma=2.0).continuation() == ()
+
+
+def test_games_rebuild_from_their_saved_parameters() -> None:
+    """`intersection_from_params` of `game_metadata(...)["params"]` gives the same game
+    (penalty form, per-player theta and vbar); metadata without `penalty` (written before
+    it existed) rebuild the paper's per-player form."""
+    from nash_jax._io import game_metadata
+    from nash_jax.games._intersection import intersection_from_params
+
+    g = nash_jax.intersection(penalty="shared", theta=[1.0, 5.0], vbar=[17.0, 19.0], gamma=7.0)
+    params = game_metadata(g)["params"]
+    h = intersection_from_params(params)
+    assert h.penalty == "shared"
+    for a, b in zip(jax.tree.leaves(g), jax.tree.leaves(h)):
+        np.testing.assert_array_equal(a, b)
+    old = {k: v for k, v in game_metadata(nash_jax.intersection())["params"].items() if k != "penalty"}
+    old["vbar"] = 18.0  # saved as a scalar then
+    assert intersection_from_params(old).penalty == "per_player"
+    np.testing.assert_array_equal(intersection_from_params(old).vbar, [18.0, 18.0])
+    with pytest.raises(ValueError, match="incomplete"):
+        intersection_from_params({"n_players": 2})
 
 
 def test_two_player_penalty_is_the_exact_product_in_its_tails() -> None:

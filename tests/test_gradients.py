@@ -58,7 +58,8 @@ PARAMETERS = [
     ("theta", 0, 1e-5),
     ("theta", 1, 5e-5),
     ("alpha", None, 1e-8),
-    ("vbar", None, 2e-4),
+    ("vbar", 0, 2e-4),
+    ("vbar", 1, 2e-4),
     ("R", None, 7e-4),
     ("L", None, 3e-5),
     ("W", None, 1.5e-5),
@@ -182,9 +183,9 @@ def test_polish_keeps_the_equilibrium_of_solve(eq, vg, mismatch, game) -> None:
 
 def test_forward_mode_value_derivatives_match_central_differences(vg, central) -> None:
     """`value_gradients` (jax.jacfwd through the implicit rule, the values' RK4 quadrature
-    included): dV/dx0 (4 entries), dV/dt0 and dV/dp for 13 game parameters (penalty, both
-    thetas, terminal loss, geometry, both bounds, horizon) agree with central differences to
-    1e-4 relative on every state."""
+    included): dV/dx0 (4 entries), dV/dt0 and dV/dp for 14 game parameters (penalty, both
+    thetas, terminal loss with both target speeds, geometry, both bounds, horizon) agree
+    with central differences to 1e-4 relative on every state."""
     bad = {}
     for (name, entry), (_, fd_values, _) in central.items():
         if name == "x0":

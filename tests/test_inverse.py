@@ -59,7 +59,8 @@ def test_fit_reports_its_history(fit) -> None:
     assert list(np.flatnonzero(np.asarray(fit.resolved))) == [0, 20, 40, 60]
     assert np.all(np.asarray(fit.valid) == len(STATES))
     np.testing.assert_array_equal(fit.x0, STATES)
-    assert float(fit.game.b) == 1e4 and float(fit.game.vbar) == 18.0
+    assert float(fit.game.b) == 1e4
+    np.testing.assert_array_equal(fit.game.vbar, [18.0, 18.0])
     assert fit.equilibria.states.shape == (len(STATES), 301, 4)
 
 

@@ -41,6 +41,7 @@ BATCH = 4  # lanes per Newton round; N = 7 states is not a multiple of it either
 T = 3.0
 K = OPTIONS.num_segments * OPTIONS.steps_per_segment + 1  # every RK4 step on [t0, T]
 G = 7  # the game's default guesses (SPEC's seven, over all tiers)
+S = G + OPTIONS.neighbours * OPTIONS.neighbour_passes  # starts: the guesses, then warm ones
 
 # (d1, v1, d2, v2) in SPEC's X0 = [15, 20] x [18, 25] per player.
 STATES = np.array(
@@ -188,22 +189,25 @@ def one_iteration_five_per_round():
 
 
 def test_main_batch_shapes_dtypes_and_echoed_inputs(main) -> None:
-    """Every Equilibria field has its documented shape (N=7, K=301, G=7, P=2, n=4) and
-    dtype; x0/t0 echo the inputs; `progress(lanes_done, lanes_total)` counts the lanes of
+    """Every Equilibria field has its documented shape (N=7, K=301, S starts: G=7 guesses
+    and the warm starts, P=2, n=4) and dtype; x0/t0 echo the inputs; `progress(lanes_done, lanes_total)` counts the lanes of
     each guess tier that runs (the first: 7 states x its guesses) up to their total."""
     eq, calls = main
     N = len(STATES)
     shapes = dict(
         x0=(N, 4), t0=(N,), values=(N, 2), converged=(N,), residual=(N,), guess=(N,), ts=(N, K),
-        states=(N, K, 4), costates=(N, K, 2, 4), controls=(N, K, 2), guess_values=(N, G, 2),
-        guess_converged=(N, G), guess_residual=(N, G), guess_iterations=(N, G),
+        states=(N, K, 4), costates=(N, K, 2, 4), controls=(N, K, 2), guess_values=(N, S, 2),
+        guess_converged=(N, S), guess_residual=(N, S), guess_iterations=(N, S),
+        distinct=(N,), confident=(N,), guess_status=(N, S), guess_source=(N, S),
     )  # fmt: skip
     for name, shape in shapes.items():
         assert getattr(eq, name).shape == shape, name
     for name in ("x0", "t0", "values", "residual", "ts", "states", "costates", "controls", "guess_values"):
         assert getattr(eq, name).dtype == np.float64, name
     assert eq.converged.dtype == bool and eq.guess_converged.dtype == bool
-    assert np.issubdtype(eq.guess.dtype, np.integer) and np.issubdtype(eq.guess_iterations.dtype, np.integer)
+    assert eq.confident.dtype == bool
+    for name in ("guess", "guess_iterations", "distinct", "guess_status", "guess_source"):
+        assert np.issubdtype(getattr(eq, name).dtype, np.integer), name
     np.testing.assert_array_equal(eq.x0, STATES)
     np.testing.assert_array_equal(eq.t0, T0)
     first_tier = len(_tiers(nash_jax.intersection().guess_controls())[0])
@@ -231,6 +235,24 @@ def test_every_state_converges_with_the_best_sum_selected(eq) -> None:
     assert np.all(eq.guess_residual[eq.guess_converged] < TOL)
     assert not eq.guess_converged[eq.guess_iterations == 0].any()
     assert np.all((eq.guess_iterations >= 0) & (eq.guess_iterations <= OPTIONS.max_iterations))
+
+
+def test_search_diagnostics_describe_the_starts(eq) -> None:
+    """`distinct` counts the different sums among a state's converged starts, `confident`
+    says whether at least two starts converged, `guess_status` is CONVERGED exactly where
+    `guess_converged`, NOT_RUN exactly where no iteration ran, and the guesses have no
+    source state."""
+    totals = np.where(eq.guess_converged, eq.guess_values.sum(-1), np.nan)
+    for n in range(len(STATES)):
+        found = np.sort(totals[n][np.isfinite(totals[n])])
+        want = 1 + int(np.sum(np.diff(found) > 1e-6 * np.maximum(np.abs(found[:-1]), 1.0)))
+        assert eq.distinct[n] == want, n
+    np.testing.assert_array_equal(eq.confident, eq.guess_converged.sum(axis=1) >= 2)
+    np.testing.assert_array_equal(eq.guess_status == nash_jax.GuessStatus.CONVERGED, eq.guess_converged)
+    np.testing.assert_array_equal(eq.guess_status == nash_jax.GuessStatus.NOT_RUN, eq.guess_iterations == 0)
+    assert np.all(eq.guess_source[:, :G] == -1)
+    # the symmetric state 6 has two mirrored equilibria of equal sum: one distinct sum
+    assert eq.distinct[6] >= 1
 
 
 def test_returned_residual_is_below_tolerance(eq) -> None:
@@ -384,8 +406,80 @@ def test_single_state_input_gives_a_batch_of_one(restart) -> None:
     assert rs.x0.shape == (1, 4) and rs.t0.shape == (1,) and rs.values.shape == (1, 2)
     assert rs.converged.shape == (1,) and rs.ts.shape == (1, K)
     assert rs.states.shape == (1, K, 4) and rs.costates.shape == (1, K, 2, 4)
-    assert rs.controls.shape == (1, K, 2) and rs.guess_values.shape == (1, G, 2)
-    assert rs.guess_converged.shape == (1, G) and rs.guess_iterations.shape == (1, G)
+    assert rs.controls.shape == (1, K, 2) and rs.guess_values.shape == (1, S, 2)
+    assert rs.guess_converged.shape == (1, S) and rs.guess_iterations.shape == (1, S)
+    # one state has no neighbours: no warm start runs
+    assert np.all(rs.guess_status[:, G:] == nash_jax.GuessStatus.NOT_RUN)
+    assert np.all(rs.guess_source == -1)
+
+
+def test_nearest_states_share_t0_and_exclude_themselves() -> None:
+    """`_nearest_states`: the k nearest other states by range-scaled distance among those
+    with the same t0; -1 where a t0 group has fewer; repeated states still exclude
+    themselves."""
+    from nash_jax._solve import _nearest_states
+
+    x0 = np.array([[0.0, 0.0], [1.0, 0.0], [3.0, 0.0], [0.0, 0.0], [0.5, 10.0]])
+    t0 = np.array([0.0, 0.0, 0.0, 0.0, 1.0])
+    near = _nearest_states(x0, t0, 2)
+    # states 0 and 3 repeat each other: equally near to state 1, in either order
+    np.testing.assert_array_equal(near[[0, 2, 3]], [[3, 1], [1, 0], [0, 1]])
+    assert sorted(near[1]) == [0, 3]
+    np.testing.assert_array_equal(near[4], [-1, -1])  # alone at t0 = 1
+    assert not np.any(near == np.arange(5)[:, None])
+
+
+def test_a_state_whose_guesses_fail_is_solved_from_its_neighbour(monkeypatch) -> None:
+    """Warm starts from neighbours: in the R = 1000 game, two nearby states whose cold
+    starts are made to diverge (NaN unknowns) are solved from a third state's equilibrium,
+    with `guess_source` naming it; that is the equilibrium the undisturbed search finds."""
+    from nash_jax import _solve
+
+    far_game = nash_jax.intersection(R=1000.0)
+    x0 = np.stack([STATES[2], STATES[2] + 0.1, STATES[2] - 0.1])
+    original = _solve._initial_unknowns
+
+    def broken_for_two(game, options, active, mesh, x, t, controls):
+        y = original(game, options, active, mesh, x, t, controls)
+        bad = np.any(np.asarray(x) != x0[0], axis=1)[:, None]
+        return nash_jax.ShootingUnknowns(
+            np.where(bad, np.nan, np.asarray(y.costates0)), np.asarray(y.nodes)
+        )
+
+    undisturbed = _numpy(nash_jax.solve(far_game, x0, options=OPTIONS, batch_size=BATCH))
+    monkeypatch.setattr(_solve, "_initial_unknowns", broken_for_two)
+    eq = _numpy(nash_jax.solve(far_game, x0, options=OPTIONS, batch_size=BATCH))
+    assert eq.converged.all()
+    assert not eq.guess_converged[1:, :G].any() and eq.guess_converged[0, :G].any()
+    # entered with non-finite unknowns: stopped as diverged without a Newton step
+    assert np.all(eq.guess_status[1:, :G] == nash_jax.GuessStatus.DIVERGED)
+    assert np.all(eq.guess_iterations[1:, :G] == 0)
+    assert np.all(eq.guess[1:] >= G)
+    np.testing.assert_array_equal(eq.guess_source[[1, 2], eq.guess[1:]], [0, 0])
+    np.testing.assert_allclose(eq.values, undisturbed.values, rtol=1e-9)
+
+
+def test_a_continuation_of_another_structure_is_refused(monkeypatch, game) -> None:
+    """`solve` refuses a `continuation()` whose games differ from the game in a static
+    field (here the penalty form), naming the method, before solving anything."""
+    other = nash_jax.intersection(penalty="shared")
+    monkeypatch.setattr(nash_jax.IntersectionGame, "continuation", lambda self: (other,))
+    with pytest.raises(ValueError, match=r"continuation\(\) must return games of the same"):
+        nash_jax.solve(game, STATES[0], options=OPTIONS)
+
+
+def test_a_sharp_penalty_is_reached_by_continuation() -> None:
+    """gamma = 40: the guesses' equilibria at gamma = 5 carried through 10 and 20
+    (`IntersectionGame.continuation`) converge on every state, to residuals below tol on
+    the returned grid, where the guesses alone on the gamma = 40 game (continuation off)
+    leave these two states unsolved."""
+    sharp = nash_jax.intersection(gamma=40.0)
+    states = np.array([[15.99, 20.89, 15.04, 22.44], [15.27, 24.6, 15.14, 24.57]])
+    eq = _numpy(nash_jax.solve(sharp, states, options=OPTIONS, batch_size=BATCH))
+    assert eq.converged.all() and np.all(eq.residual < TOL)
+    direct = nash_jax.SolverOptions(continuation=False)
+    cold = _numpy(nash_jax.solve(sharp, states, options=direct, batch_size=BATCH))
+    assert not cold.converged.any()
 
 
 # ---------------------------------------------------------------------------------------
@@ -457,17 +551,23 @@ def test_rounds_run_only_the_live_lanes_and_lose_no_lane(monkeypatch, slots) -> 
         return y_new, stopped, stopped, steps, np.ones(slots)  # every lane stalls
 
     monkeypatch.setattr(_solve, "_newton_round", round_stand_in)
-    options = nash_jax.SolverOptions(max_iterations=max_it, round_iterations=per_round)
+    options = nash_jax.SolverOptions(
+        max_iterations=max_it, round_iterations=per_round, stall_iterations=10
+    )
     x0 = np.stack([need, np.arange(total)], axis=1).astype(float)
     y0 = nash_jax.ShootingUnknowns(np.zeros((total, 1)), np.arange(total, dtype=float)[:, None, None])
     # every lane its own state: no other lane of its state converges, so none is stopped
     # as stalled although every residual stalls
     states = np.arange(total)
-    y, iterations = _solve._run_newton(
+    y, iterations, status = _solve._run_newton(
         None, options, None, None, x0, np.zeros(total), y0, slots, None, states
     )
     want = np.minimum(need, max_it)
     np.testing.assert_array_equal(iterations, want)
+    # converged (stopped) where the need was met within the budget, else out of iterations
+    np.testing.assert_array_equal(
+        status, np.where(need <= max_it, nash_jax.GuessStatus.CONVERGED, nash_jax.GuessStatus.MAX_ITERATIONS)
+    )
     np.testing.assert_array_equal(y.costates0[:, 0], want)
     np.testing.assert_array_equal(y.nodes[:, 0, 0], np.arange(total))  # each lane its own
     assert lives[0] == slots and lives[-1] < slots
@@ -508,10 +608,14 @@ def test_stalled_lanes_stop_once_another_guess_of_their_state_converged(monkeypa
         return y, converged, converged, steps, residual
 
     monkeypatch.setattr(_solve, "_newton_round", round_stand_in)
-    options = nash_jax.SolverOptions(max_iterations=max_it, round_iterations=per_round)
+    options = nash_jax.SolverOptions(
+        max_iterations=max_it, round_iterations=per_round, stall_iterations=10
+    )
     x0 = np.stack([np.arange(total), np.zeros(total)], axis=1).astype(float)
     y0 = nash_jax.ShootingUnknowns(np.zeros((total, 1)), np.zeros((total, 1, 1)))
-    _, iterations = _solve._run_newton(None, options, None, None, x0, np.zeros(total), y0, slots, None, states)
+    _, iterations, status = _solve._run_newton(
+        None, options, None, None, x0, np.zeros(total), y0, slots, None, states
+    )
     first_lane, second_lane = iterations[0::2], iterations[1::2]
     np.testing.assert_array_equal(first_lane, np.minimum(need, max_it))
     # residual after rounds 1, 2, 3 is rate^0, rate^-1, rate^-2: rounds 1 and 3 ten
@@ -521,10 +625,15 @@ def test_stalled_lanes_stop_once_another_guess_of_their_state_converged(monkeypa
     stalls = rate**2 < 10
     want = np.where(stalls & (need <= max_it), sibling_done, max_it)
     np.testing.assert_array_equal(want, [15, 40, 40, 15, 40, 15, 25])  # the cases above
+    stalled = status[1::2] == nash_jax.GuessStatus.STALLED
     if slots == 1:
         np.testing.assert_array_equal(second_lane, max_it)
+        assert not stalled.any()
         return
     np.testing.assert_array_equal(second_lane, want)
+    # a lane stopped before max_iterations is marked stalled, the others out of iterations
+    np.testing.assert_array_equal(stalled, want < max_it)
+    np.testing.assert_array_equal(status[1::2][~stalled], nash_jax.GuessStatus.MAX_ITERATIONS)
     # the two lanes of a state entered in the same round
     assert all(entered[2 * s] == entered[2 * s + 1] for s in range(need.size)), entered
 
@@ -535,12 +644,16 @@ def test_no_converged_guess_gives_nan_not_a_value(one_iteration) -> None:
     exactly 1 iteration, and the kept trajectory (guess of the smallest residual) starts at
     x0 and has a residual above tol. Custom guesses set G = 3."""
     eq = one_iteration["default"]
-    assert eq.values.shape == (1, 2) and eq.guess_values.shape == (1, 3, 2)
+    warm = ONE_ITERATION.neighbours * ONE_ITERATION.neighbour_passes
+    assert eq.values.shape == (1, 2) and eq.guess_values.shape == (1, 3 + warm, 2)
     assert not eq.converged[0]
     assert np.all(np.isnan(eq.values))
-    assert not eq.guess_converged.any()
+    assert not eq.guess_converged.any() and not eq.confident.any() and eq.distinct[0] == 0
     assert np.all(np.isnan(eq.guess_values))
-    np.testing.assert_array_equal(eq.guess_iterations, [[1, 1, 1]])
+    np.testing.assert_array_equal(eq.guess_iterations, [[1, 1, 1] + [0] * warm])
+    np.testing.assert_array_equal(
+        eq.guess_status, [[nash_jax.GuessStatus.MAX_ITERATIONS] * 3 + [nash_jax.GuessStatus.NOT_RUN] * warm]
+    )
     assert eq.guess[0] == np.argmin(eq.guess_residual[0])
     assert np.all(eq.guess_residual >= TOL) and eq.residual[0] >= TOL
     np.testing.assert_array_equal(eq.states[0, 0], STATES[0])

@@ -8,6 +8,8 @@
   `jax.distributed`, several processes (`shard_owner`).
 - `fit_costate_structure`, `split_structure`, `interaction_type`, ...: the co-state
   structure `y_i = (lambda_i[v_i](T), t_in_i, t_out_i, q_i)`.
+- `load_reference_mat`: trajectories published as `.mat` files by the paper's authors,
+  for comparisons (`benchmarks/authors_data.py`).
 """
 
 from ._dataset import (
@@ -36,6 +38,10 @@ from ._grid import (
     cost_to_go as cost_to_go,
     default_times as default_times,
     equilibria_on_grid as equilibria_on_grid,
+)
+from ._reference import (
+    ReferenceTrajectories as ReferenceTrajectories,
+    load_reference_mat as load_reference_mat,
 )
 from ._structure import (
     CostateStructure as CostateStructure,

@@ -745,21 +745,16 @@ class Dataset:
 
     def game(self) -> AbstractGame:
         """The game the dataset was generated for, rebuilt from the manifest's parameters
-        (`nash_jax.intersection(...)`).
+        (`nash_jax.games._intersection.intersection_from_params`: parameters, penalty form).
 
         **Raises:** `ValueError` for a game class other than `IntersectionGame`.
         """
         meta = self.manifest.get("config", {}).get("game", {})
         if meta.get("class") != "IntersectionGame":
             raise ValueError(f"Dataset.game: cannot rebuild a {meta.get('class')!r} from its parameters")
-        from ..games._intersection import intersection
+        from ..games._intersection import intersection_from_params
 
-        p = meta["params"]
-        return intersection(
-            int(p["n_players"]), R=p["R"], L=p["L"], W=p["W"], b=p["b"], gamma=p["gamma"],
-            theta=p["theta"], alpha=p["alpha"], vbar=p["vbar"], T=p["horizon"],
-            u_min=p["control_lower"], u_max=p["control_upper"],
-        )  # fmt: skip
+        return intersection_from_params(meta["params"])
 
 
 def load_dataset(

@@ -22,11 +22,18 @@ def _zone_factor(d, theta, gamma, R, L, W):
 class IntersectionGame(AbstractGame):
     """Players on roads that cross at one intersection; state `(d_1, v_1, d_2, v_2, ...)`.
 
-    Dynamics `d_i' = v_i`, `v_i' = u_i`. Losses `l_i = u_i^2 + phi_i(x)` with the softened
-    collision penalty `phi_i = b s(d_i, theta_i) sum_{j != i} s(d_j, 1)` (pairwise; for two
-    players exactly the paper's `b s(d_i, theta_i) s(d_-i, 1)`), and
-    `g_i = -alpha d_i(T) + (v_i(T) - vbar)^2`. Build it with `nash_jax.intersection`, which
-    validates the parameters.
+    Dynamics `d_i' = v_i`, `v_i' = u_i`. Losses `l_i = u_i^2 + phi_i(x)` with a softened
+    collision penalty `phi_i` and `g_i = -alpha d_i(T) + (v_i(T) - vbar_i)^2`. Two forms of
+    the penalty (`penalty`):
+
+    - `"per_player"` (the paper's text): `phi_i = b s(d_i, theta_i) sum_{j != i} s(d_j, 1)`
+      (pairwise; for two players exactly the paper's `b s(d_i, theta_i) s(d_-i, 1)`);
+    - `"shared"` (the authors' released code and datasets): every player pays the same
+      `phi = b sum_{i < j} s(d_i, theta_i) s(d_j, theta_j)` (for two players
+      `b s(d_1, theta_1) s(d_2, theta_2)`).
+
+    The two agree for `theta = 1`. Build it with `nash_jax.intersection`, which validates
+    the parameters.
     """
 
     n_players: int = eqx.field(static=True)
@@ -42,7 +49,8 @@ class IntersectionGame(AbstractGame):
     gamma: Float[Array, ""]
     theta: Float[Array, " players"]
     alpha: Float[Array, ""]
-    vbar: Float[Array, ""]
+    vbar: Float[Array, " players"]
+    penalty: str = eqx.field(static=True, default="per_player")
     control_law: ClassVar[str] = "quadratic"
 
     def dynamics(self, x, u):
@@ -52,11 +60,14 @@ class IntersectionGame(AbstractGame):
     def collision_penalty(self, x: Float[Array, " state"]) -> Float[Array, " players"]:
         """`phi_i(x)` for every player."""
         d = x[0::2]
+        P = self.n_players
         own = _zone_factor(d, self.theta, self.gamma, self.R, self.L, self.W)
+        if self.penalty == "shared":
+            pairs = sum(own[i] * own[j] for i in range(P) for j in range(i + 1, P))
+            return jnp.full(P, self.b * pairs)
         other = _zone_factor(d, 1.0, self.gamma, self.R, self.L, self.W)
         # sum over the other players, term by term (a total minus own term would cancel
         # in the penalty's far tails)
-        P = self.n_players
         others = jnp.stack([sum(other[j] for j in range(P) if j != i) for i in range(P)])
         return self.b * own * others
 
@@ -95,11 +106,39 @@ class IntersectionGame(AbstractGame):
         clip = lambda u: jnp.clip(u, self.control_lower, self.control_upper).astype(dtype)  # noqa: E731
         return clip(first), clip(rest)
 
+    def continuation(self):
+        """The same game at the penalty sharpnesses `gamma = 5, 10, 20, ...` below its own
+        (each twice the last), or `()` for `gamma <= 5` (`CONTINUATION_GAMMA`).
+
+        The paper chose `gamma = 5` "to enable BVP convergence": sharper penalties steepen
+        the co-state jumps at the collision box until Newton from constant controls
+        rarely converges (docs/SOLVER.md, "The search"), while the equilibria move
+        continuously with `gamma`. A traced `gamma` gives `()`.
+        """
+        if isinstance(self.gamma, jax.core.Tracer):
+            return ()
+        target = float(np.asarray(self.gamma))
+        gammas = []
+        g = CONTINUATION_GAMMA
+        while g < target * (1 - 1e-12):
+            gammas.append(g)
+            g *= CONTINUATION_RATIO
+        return tuple(
+            eqx.tree_at(lambda game: game.gamma, self, jnp.asarray(g, self.gamma.dtype))
+            for g in gammas
+        )
+
     def initial_state_box(self):
         lo = jnp.tile(jnp.asarray([15.0, 18.0]), self.n_players)
         hi = jnp.tile(jnp.asarray([20.0, 25.0]), self.n_players)
         return lo, hi
 
+
+CONTINUATION_GAMMA = 5.0
+"""The penalty sharpness `IntersectionGame.continuation` starts from (the paper's)."""
+
+CONTINUATION_RATIO = 2.0
+"""The ratio of consecutive penalty sharpnesses of `IntersectionGame.continuation`."""
 
 _DEFAULTS = dict(
     R=70.0, L=3.0, W=1.5, b=1e4, gamma=5.0, theta=5.0, alpha=1e-6, vbar=18.0, T=3.0,
@@ -117,16 +156,26 @@ def _concrete(name, value):
     return arr
 
 
-def intersection(n_players: int = 2, **overrides) -> IntersectionGame:
+PENALTIES = ("per_player", "shared")
+"""The forms of `IntersectionGame.penalty`."""
+
+
+def intersection(
+    n_players: int = 2, *, penalty: str = "per_player", **overrides
+) -> IntersectionGame:
     """The paper's uncontrolled-intersection game with SPEC.md's values as defaults.
 
     **Arguments:**
     - `n_players`: number of players (>= 2), each on its own road through the intersection.
+    - `penalty`: `"per_player"` (the paper's `phi_i = b s(d_i, theta_i) s(d_-i, 1)`) or
+      `"shared"` (the authors' code: `phi_1 = phi_2 = b s(d_1, theta_1) s(d_2, theta_2)`);
+      see `IntersectionGame`.
     - `**overrides`: any of `R` (road length, m, > 0), `L` (car length, m, >= 0), `W`
       (car width, m, >= 0), `b` (penalty height, >= 0), `gamma` (penalty sharpness, >= 0),
       `theta` (safety-buffer factor, scalar or one per player, >= 0), `alpha` (reward per
-      metre travelled), `vbar` (target speed, m/s), `T` (horizon, s, > 0), `u_min`, `u_max`
-      (acceleration bounds, scalar or one per player, `u_min < u_max`).
+      metre travelled), `vbar` (target terminal speed, m/s, scalar or one per player), `T`
+      (horizon, s, > 0), `u_min`, `u_max` (acceleration bounds, scalar or one per player,
+      `u_min < u_max`). Every value must be finite.
 
     **Returns:** an `IntersectionGame`.
 
@@ -134,6 +183,8 @@ def intersection(n_players: int = 2, **overrides) -> IntersectionGame:
     """
     if not isinstance(n_players, int) or n_players < 2:
         raise ValueError(f"intersection: `n_players` must be an integer >= 2, got {n_players!r}")
+    if penalty not in PENALTIES:
+        raise ValueError(f"intersection: `penalty` must be one of {PENALTIES}, got {penalty!r}")
     unknown = set(overrides) - set(_DEFAULTS)
     if unknown:
         raise ValueError(
@@ -154,7 +205,7 @@ def intersection(n_players: int = 2, **overrides) -> IntersectionGame:
         arr = concrete[name]
         if arr is not None and not np.all(ok(arr)):
             raise ValueError(f"intersection: `{name}` must be {accepted}, got {p[name]!r}")
-    for name in ("theta", "u_min", "u_max"):
+    for name in ("theta", "vbar", "u_min", "u_max"):
         arr = concrete[name]
         if arr is not None and arr.shape not in ((), (n_players,)):
             raise ValueError(
@@ -190,7 +241,26 @@ def intersection(n_players: int = 2, **overrides) -> IntersectionGame:
         gamma=scalar("gamma"),
         theta=per_player("theta"),
         alpha=scalar("alpha"),
-        vbar=scalar("vbar"),
+        vbar=per_player("vbar"),
+        penalty=penalty,
     )
+
+
+def intersection_from_params(params: dict) -> IntersectionGame:
+    """The `IntersectionGame` whose fields `nash_jax._io.game_metadata` saved as `params`
+    (metadata written before `penalty` existed rebuild the paper's per-player form).
+
+    **Raises:** `ValueError` for missing or invalid parameters.
+    """
+    try:
+        return intersection(
+            int(params["n_players"]), penalty=params.get("penalty", "per_player"),
+            R=params["R"], L=params["L"], W=params["W"], b=params["b"],
+            gamma=params["gamma"], theta=params["theta"], alpha=params["alpha"],
+            vbar=params["vbar"], T=params["horizon"], u_min=params["control_lower"],
+            u_max=params["control_upper"],
+        )  # fmt: skip
+    except (KeyError, TypeError) as e:
+        raise ValueError(f"intersection: saved game parameters are incomplete ({e!r})") from None
 
 

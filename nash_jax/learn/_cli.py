@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from .._io import atomic_write as _atomic_write
+from ..games._intersection import intersection_from_params
 
 MODEL_FILE = "models.eqx"
 TRAIN_FILE = "train.json"
@@ -86,8 +87,6 @@ def _write_json(path: Path, obj) -> None:
 
 def _game_of(data: Path):
     """The intersection game a dataset was generated for (its manifest's parameters)."""
-    import nash_jax
-
     try:
         manifest = json.loads((data / "manifest.json").read_text())
         game = manifest["config"]["game"]
@@ -99,11 +98,7 @@ def _game_of(data: Path):
     if game.get("class") != "IntersectionGame":
         raise _usage(f"--data {str(data)!r}: a {game.get('class')!r} dataset; train/evaluate need the intersection game")
     try:
-        return nash_jax.intersection(
-            int(params["n_players"]), R=params["R"], L=params["L"], W=params["W"], b=params["b"],
-            gamma=params["gamma"], theta=params["theta"], alpha=params["alpha"], vbar=params["vbar"],
-            T=params["horizon"], u_min=params["control_lower"], u_max=params["control_upper"],
-        )  # fmt: skip
+        return intersection_from_params(params)
     except (KeyError, TypeError, ValueError) as e:
         raise _usage(f"--data {str(data)!r}: the manifest's game parameters are unusable ({e})") from None
 
