@@ -79,20 +79,6 @@ def _args(argv: list[str] | None) -> argparse.Namespace:
     return a
 
 
-def _scipy_params(game) -> ref.IntersectionParams:
-    """The scipy oracle's parameters, read off the JAX game so both solve the same game."""
-    lo, hi = np.asarray(game.control_lower), np.asarray(game.control_upper)
-    if not (np.all(lo == lo[0]) and np.all(hi == hi[0])):
-        raise ValueError("the scipy reference needs the same control bounds for both players")
-    theta = np.asarray(game.theta)
-    return ref.IntersectionParams(
-        R=float(game.R), L=float(game.L), W=float(game.W), b=float(game.b),
-        gamma=float(game.gamma), theta=(float(theta[0]), float(theta[1])),
-        alpha=float(game.alpha), vbar=float(game.vbar), T=float(game.horizon),
-        u_min=float(lo[0]), u_max=float(hi[0]),
-    )  # fmt: skip
-
-
 def _time_nash_jax(game, X, guesses, options, batch_size) -> dict[str, Any]:
     def call():
         t = time.perf_counter()
@@ -241,7 +227,7 @@ def main(argv: list[str] | None = None) -> int:
         n_guesses = len(guesses)
     X = nash_jax.latin_hypercube(game, args.n, seed=args.seed)
     sub = X[: args.scipy_n]
-    params = _scipy_params(game)
+    params = ref.params_of(game)
     machine = _results.machine()
     source = _results.source()  # before solving: the code that is about to be measured
     started = datetime.datetime.now(datetime.timezone.utc).isoformat()

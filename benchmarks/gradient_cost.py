@@ -17,7 +17,7 @@ What it measures, all in one run on one machine:
    Each compiled program is called once to compile, then `--repeats` times; the median
    is reported, with ratios to `solve` from this same run.
 2. Accuracy. `--fd-n` Latin-hypercube states (`--fd-seed`), each played from a t0 drawn
-   from {0.1, 0.2, ..., 1.5} s, game theta = (1, 5). For x0 (4 entries), t0 and 13 game
+   from {0.1, 0.2, ..., 1.5} s, game theta = (1, 5). For x0 (4 entries), t0 and 14 game
    parameters: the implicit derivative of both players' values (`value_gradients`) against
    a central difference of the polished values (steps as tests/test_gradients.py), relative
    error `max_i |g_i - fd_i| / max(max_i |fd_i|, 1e-5 max(1, max_i |V_i|))`. Reported: the
@@ -59,7 +59,8 @@ PARAMETERS = [  # (field, entry, central-difference step), as tests/test_gradien
     ("theta", 0, 1e-5),
     ("theta", 1, 5e-5),
     ("alpha", None, 1e-8),
-    ("vbar", None, 2e-4),
+    ("vbar", 0, 2e-4),
+    ("vbar", 1, 2e-4),
     ("R", None, 7e-4),
     ("L", None, 3e-5),
     ("W", None, 1.5e-5),
