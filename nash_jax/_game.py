@@ -54,7 +54,9 @@ class AbstractGame(eqx.Module):
 
     def guess_controls(self) -> tuple[Float[Array, "guesses players"], ...]:
         """Constant controls from which the solver starts Newton, in tiers: every state
-        tries the first tier; a later tier runs only for the states no earlier tier solved.
+        tries the first tier; a later tier runs only for the states with fewer than
+        `SolverOptions.min_converged` converged starts (with the default 1: the states
+        none of whose guesses converged).
 
         The default is one tier: every player at the centre of its box, all players at
         either bound, and each player alone at either bound. Games override it with
