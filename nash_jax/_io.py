@@ -161,7 +161,7 @@ def load_equilibria(path: str | os.PathLike) -> tuple[Equilibria, dict[str, Any]
                 f"{path}: unknown format {metadata.get('format')!r}, expected {FORMAT!r}"
             )
         arrays = {name: data[name] for name in FIELDS if name in data.files}
-        if set(SEARCH_FIELDS) - set(arrays) == set(SEARCH_FIELDS):
+        if not any(name in arrays for name in SEARCH_FIELDS):
             arrays.update(_search_fields(arrays))  # written before they existed
         missing = [name for name in FIELDS if name not in arrays]
         if missing:
@@ -181,17 +181,16 @@ def _search_fields(arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     start was a guess, a failed one that ran is reported out of iterations (older files
     did not say whether it diverged or stalled)."""
     from ._equilibria import GuessStatus
-    from ._solve import distinct_equilibria
+    from ._solve import search_diagnostics
 
     ok = np.asarray(arrays["guess_converged"], dtype=bool)
-    totals = np.where(ok, np.asarray(arrays["guess_values"]).sum(-1), np.inf)
     ran = np.asarray(arrays["guess_iterations"]) > 0
     status = np.where(ok, GuessStatus.CONVERGED,
                       np.where(ran, GuessStatus.MAX_ITERATIONS, GuessStatus.NOT_RUN))  # fmt: skip
-    converged = np.asarray(arrays["converged"], dtype=bool)
+    distinct, confident = search_diagnostics(ok, arrays["guess_values"], arrays["converged"])
     return {
-        "distinct": np.where(converged, distinct_equilibria(totals), 0),
-        "confident": converged & (ok.sum(axis=1) >= 2),
+        "distinct": distinct,
+        "confident": confident,
         "guess_status": status.astype(np.int8),
         "guess_source": np.full(ok.shape, -1),
     }

@@ -615,13 +615,12 @@ def solve(
             run(level, lanes, _take(starts.y, lanes), warm=True)
     # 3. warm starts from the equilibria of the nearest states, for the states that still
     # have fewer than `min_converged` converged starts, while that solves or improves any
-    if k and N > 1:
-        near = _nearest_states(x0, t0, k)
+    if k and N > 1 and np.any(starts.ok.sum(axis=1) < options.min_converged):
+        src = _nearest_states(x0, t0, k)
         changed = np.ones(N, bool)
         for p in range(options.neighbour_passes):
             best, total = starts.best()
             need = starts.ok.sum(axis=1) < options.min_converged
-            src = near
             use = need[:, None] & (src >= 0) & np.isfinite(total)[src] & changed[src]
             # not back from a state whose own winner came from this one
             use &= starts.source[src, best[src]] != np.arange(N)[:, None]
@@ -645,7 +644,7 @@ def solve(
     )  # fmt: skip
     # the full system must hold too (this also guards the active-component detection)
     converged = converged & (res < options.tol)
-    distinct = starts.distinct()
+    distinct, confident = search_diagnostics(starts.ok, starts.values, converged)
     # values of the returned (full-system) solution
     best_values = np.where(converged[:, None], dense_values, np.nan)
     eq = Equilibria(
@@ -659,8 +658,8 @@ def solve(
         states=states,
         costates=costates,
         controls=controls,
-        distinct=np.where(converged, distinct, 0),
-        confident=converged & (starts.ok.sum(axis=1) >= 2),
+        distinct=distinct,
+        confident=confident,
         guess_values=np.where(starts.ok[..., None], starts.values, np.nan),
         guess_converged=starts.ok,
         guess_residual=starts.residual,
@@ -712,20 +711,22 @@ class _Starts:
         best = np.argmin(totals, axis=1)
         return best, totals[np.arange(self.N), best]
 
-    def distinct(self):
-        """Per state: the number of distinct converged equilibria (`DISTINCT_RTOL`)."""
-        return distinct_equilibria(self.totals())
 
 
-def distinct_equilibria(totals: np.ndarray) -> np.ndarray:
-    """Per state, the number of distinct sums `V_1 + ... + V_P` (`DISTINCT_RTOL`) among
-    its starts' `totals (N, S)` (`inf` for a start that did not converge)."""
-    totals = np.sort(totals, axis=1)
+def search_diagnostics(guess_converged, guess_values, converged):
+    """`Equilibria.distinct` and `Equilibria.confident` from the per-start arrays: per
+    converged state, the number of distinct sums `V_1 + ... + V_P` (`DISTINCT_RTOL`) among
+    its converged starts (0 where unconverged), and whether at least two starts converged.
+    """
+    ok = np.asarray(guess_converged, dtype=bool)
+    converged = np.asarray(converged, dtype=bool)
+    totals = np.sort(np.where(ok, np.asarray(guess_values).sum(-1), np.inf), axis=1)
     finite = np.isfinite(totals)
     scale = np.maximum(np.abs(totals[:, :-1]), 1.0)
     with np.errstate(invalid="ignore"):  # inf - inf past the converged ones
         gaps = (np.diff(totals, axis=1) > DISTINCT_RTOL * scale) & finite[:, 1:]
-    return np.where(finite[:, 0], 1 + gaps.sum(axis=1), 0)
+    distinct = np.where(finite[:, 0] & converged, 1 + gaps.sum(axis=1), 0)
+    return distinct, converged & (ok.sum(axis=1) >= 2)
 
 
 def _continuation_levels(game: AbstractGame, options: SolverOptions) -> tuple[AbstractGame, ...]:
