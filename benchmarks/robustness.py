@@ -24,6 +24,7 @@ per state. Prints a table, writes the JSON and a PNG (`--out` with `.png`).
 """
 
 import argparse
+import dataclasses
 import datetime
 import sys
 import time
@@ -52,7 +53,7 @@ def _scipy(variant, game, x0, processes) -> np.ndarray:
         return np.where(res.converged, res.values.sum(axis=1), np.inf)
     out = []
     for x in x0:
-        p = ref.IntersectionParams(**{**params.__dict__, "vbar": (float(x[1]), float(x[3]))})
+        p = dataclasses.replace(params, vbar=(float(x[1]), float(x[3])))
         res = ref.solve_states(x[None], params=p)
         out.append(res.values.sum() if res.converged[0] else np.inf)
     return np.asarray(out)
