@@ -53,6 +53,13 @@ class Equilibria(eqx.Module):
       two starts. `False` where a single start found it: another start might have found
       a lower one, so such a state deserves a second look (more guesses, or a batch with
       more neighbouring states).
+    - `discretisation_error (N,)`: an estimate of the relative error of `values` due to
+      the fixed RK4 grid (`SolverOptions.steps_per_segment`): the largest change of any
+      `V_i`, relative to `max(|V_i|, 1)`, when the returned solution's segments are
+      integrated again with half the step. NaN where unconverged. Above about `1e-3` the
+      grid does not resolve the game (e.g. a sharp collision penalty) and its equilibria
+      may be ranked wrongly: solve again with more `steps_per_segment` (docs/SOLVER.md,
+      "Choosing the discretisation").
     - `ts (N, K)`: time grid over `[t0, T]` (every RK4 step).
     - `states (N, K, n)`, `costates (N, K, P, n)` (player `i`'s co-state on the joint state,
       SPEC.md's sign), `controls (N, K, P)`.
@@ -77,6 +84,7 @@ class Equilibria(eqx.Module):
     controls: Float[Array, "N K P"]
     distinct: Int[Array, " N"]
     confident: Bool[Array, " N"]
+    discretisation_error: Float[Array, " N"]
     guess_values: Float[Array, "N S P"]
     guess_converged: Bool[Array, "N S"]
     guess_residual: Float[Array, "N S"]

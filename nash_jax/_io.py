@@ -163,6 +163,8 @@ def load_equilibria(path: str | os.PathLike) -> tuple[Equilibria, dict[str, Any]
         arrays = {name: data[name] for name in FIELDS if name in data.files}
         if not any(name in arrays for name in SEARCH_FIELDS):
             arrays.update(_search_fields(arrays))  # written before they existed
+        if "discretisation_error" not in arrays:  # not estimated before it existed
+            arrays["discretisation_error"] = np.full(np.shape(arrays["converged"]), np.nan)
         missing = [name for name in FIELDS if name not in arrays]
         if missing:
             raise ValueError(f"{path} lacks the Equilibria field(s) {missing}")

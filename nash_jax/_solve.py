@@ -304,6 +304,7 @@ def _dense(game, options: SolverOptions, active, mesh, x0, t0, y):
     residual, which `_trajectory` then measures, is at roundoff too."""
     reduced = options.shooting(game, active)
     shooting = options.shooting(game)
+    halved = MultipleShooting(game, options.num_segments, 2 * options.steps_per_segment)
     n = game.state_dim
     d = n * (1 + game.n_players)
     left_out = () if active is None else tuple(sorted(set(range(n, d)) - set(active)))
@@ -317,12 +318,17 @@ def _dense(game, options: SolverOptions, active, mesh, x0, t0, y):
             dy, _, _ = shooting.newton_correction(y_full, (x0b, t0b), free=left_out)
             y_full = jax.tree.map(lambda a, b: a + b, y_full, dy)
         zs, values, res = _trajectory(shooting, y_full, x0b, t0b, save_steps=True)
+        # the values again with half the RK4 step, from the same nodes: their change
+        # estimates the discretisation's error in the values (RK4: the halved step's own
+        # error is about 1/16 of it)
+        _, fine_values, _ = _trajectory(halved, y_full, x0b, t0b, save_steps=False)
+        error = jnp.max(jnp.abs(fine_values - values) / jnp.maximum(jnp.abs(values), 1.0))
         # each segment's last point repeats the next segment's first; keep the final one
         z = jnp.concatenate([zs[:, :-1].reshape(-1, zs.shape[-1]), zs[-1, -1:]])
         x, lam = unpack(game, z)
         u = jax.vmap(lambda xi, li: equilibrium_controls(game, xi, li))(x, lam)
         ts = jnp.linspace(t0b, game.horizon, z.shape[0])
-        return ts, x, lam, u, values, res
+        return ts, x, lam, u, values, res, error
 
     return map_over_devices(mesh, lane, x0, t0, y)
 
@@ -638,7 +644,7 @@ def solve(
     converged = np.isfinite(total)
     best = np.where(converged, best, np.argmin(starts.residual, axis=1))
     y_best = _take(starts.y, np.arange(N) * S + best)
-    ts, states, costates, controls, dense_values, res = _map_batches(
+    ts, states, costates, controls, dense_values, res, discretisation = _map_batches(
         lambda a, b, c: _dense(game, options, active, mesh, a, b, c),
         _round_up(min(slots, _bucket(N, batch_size)), mesh), mesh, x0, t0, y_best,
     )  # fmt: skip
@@ -660,6 +666,7 @@ def solve(
         controls=controls,
         distinct=distinct,
         confident=confident,
+        discretisation_error=np.where(converged, discretisation, np.nan),
         guess_values=np.where(starts.ok[..., None], starts.values, np.nan),
         guess_converged=starts.ok,
         guess_residual=starts.residual,
@@ -673,6 +680,12 @@ def solve(
 DISTINCT_RTOL = 1e-6
 """Two converged starts of a state found the same equilibrium when their `V_1 + ... + V_P`
 agree to this relative tolerance (their residuals are far below it)."""
+
+
+DISCRETISATION_RTOL = 1e-3
+"""`Equilibria.discretisation_error` above which the RK4 grid is reported as too coarse
+for the game (`nash-jax solve` prints the count): the size of the differences by which
+the benchmarks rank one equilibrium as better than another."""
 
 
 class _Starts:

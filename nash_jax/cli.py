@@ -256,6 +256,7 @@ def search_summary(eq) -> str:
     """Two lines on how the search went: converged states found by a single start (not
     `confident`), distinct equilibria per state, and every start's `GuessStatus`."""
     from ._equilibria import GuessStatus
+    from ._solve import DISCRETISATION_RTOL
 
     converged = np.asarray(eq.converged, dtype=bool)
     doubtful = int(np.sum(converged & ~np.asarray(eq.confident, dtype=bool)))
@@ -265,10 +266,18 @@ def search_summary(eq) -> str:
         f"{s.name.lower()} {int(np.sum(status == s))}" for s in GuessStatus if s != GuessStatus.NOT_RUN
     )
     mean = f"{distinct.mean():.2f}" if distinct.size else "n/a"
+    error = np.asarray(eq.discretisation_error)[converged]
+    coarse = int(np.sum(error > DISCRETISATION_RTOL))
+    grid = f"RK4 grid error of the values above {DISCRETISATION_RTOL:g}: {coarse}"
+    if error.size and np.any(np.isfinite(error)):
+        grid += f" (largest {np.nanmax(error):.1e})"
+    if coarse:
+        grid += "; solve again with a larger SolverOptions.steps_per_segment"
     return (
         f"single-start (not confident): {doubtful}; distinct equilibria per converged state: "
         f"mean {mean}, max {int(distinct.max()) if distinct.size else 0}\n"
-        f"starts: {counts} (not run {int(np.sum(status == GuessStatus.NOT_RUN))})"
+        f"starts: {counts} (not run {int(np.sum(status == GuessStatus.NOT_RUN))})\n"
+        f"{grid}"
     )
 
 

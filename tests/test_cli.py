@@ -307,7 +307,8 @@ def test_files_without_the_search_fields_load_with_them_derived(solved, tmp_path
 
     old = tmp_path / "old.npz"
     with np.load(solved, allow_pickle=False) as data:
-        np.savez(old, **{k: data[k] for k in data.files if k not in SEARCH_FIELDS})
+        np.savez(old, **{k: data[k] for k in data.files
+                         if k not in SEARCH_FIELDS + ("discretisation_error",)})
     new, _ = load_equilibria(solved)
     eq, _ = load_equilibria(old)
     np.testing.assert_array_equal(eq.distinct, new.distinct)
@@ -315,6 +316,7 @@ def test_files_without_the_search_fields_load_with_them_derived(solved, tmp_path
     for s in (nash_jax.GuessStatus.CONVERGED, nash_jax.GuessStatus.NOT_RUN):
         np.testing.assert_array_equal(eq.guess_status == s, new.guess_status == s)
     assert np.all(eq.guess_source == -1)
+    assert np.all(np.isnan(eq.discretisation_error))  # not estimated then
     with np.load(solved, allow_pickle=False) as data:
         np.savez(old, **{k: data[k] for k in data.files if k != "distinct"})
     with pytest.raises(ValueError, match="distinct"):

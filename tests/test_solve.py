@@ -255,6 +255,16 @@ def test_search_diagnostics_describe_the_starts(eq) -> None:
     assert eq.distinct[6] >= 1
 
 
+def test_the_default_grid_resolves_the_default_game(eq) -> None:
+    """`discretisation_error` (the values' change when the returned solution is
+    integrated with half the RK4 step) is finite and below `DISCRETISATION_RTOL` on the
+    paper's game; NaN where a state did not converge."""
+    from nash_jax._solve import DISCRETISATION_RTOL
+
+    assert np.all(np.isfinite(eq.discretisation_error))
+    assert np.all((eq.discretisation_error >= 0) & (eq.discretisation_error < DISCRETISATION_RTOL))
+
+
 def test_returned_residual_is_below_tolerance(eq) -> None:
     """The returned (dense, full-system) solution of every converged state has a shooting
     residual below tol, as has its winning guess."""
@@ -480,6 +490,18 @@ def test_a_sharp_penalty_is_reached_by_continuation() -> None:
     direct = nash_jax.SolverOptions(continuation=False)
     cold = _numpy(nash_jax.solve(sharp, states, options=direct, batch_size=BATCH))
     assert not cold.converged.any()
+    # the 10-step grid does not resolve a penalty 1/40 m wide, and says so: its estimate
+    # is the size of the values' change on a grid four times finer, whose own estimate
+    # is below the threshold
+    from nash_jax._solve import DISCRETISATION_RTOL
+
+    assert np.all(eq.discretisation_error > DISCRETISATION_RTOL)
+    fine = dataclasses.replace(OPTIONS, steps_per_segment=40, search_steps_per_segment=20)
+    resolved = _numpy(nash_jax.solve(sharp, states, options=fine, batch_size=BATCH))
+    assert resolved.converged.all()
+    assert np.all(resolved.discretisation_error < DISCRETISATION_RTOL / 10)
+    change = np.max(np.abs(eq.values - resolved.values) / np.abs(resolved.values), axis=1)
+    assert np.all((eq.discretisation_error > change / 2.5) & (eq.discretisation_error < 2.5 * change))
 
 
 # ---------------------------------------------------------------------------------------
@@ -649,6 +671,7 @@ def test_no_converged_guess_gives_nan_not_a_value(one_iteration) -> None:
     assert not eq.converged[0]
     assert np.all(np.isnan(eq.values))
     assert not eq.guess_converged.any() and not eq.confident.any() and eq.distinct[0] == 0
+    assert np.isnan(eq.discretisation_error[0])
     assert np.all(np.isnan(eq.guess_values))
     np.testing.assert_array_equal(eq.guess_iterations, [[1, 1, 1] + [0] * warm])
     np.testing.assert_array_equal(
