@@ -2,7 +2,7 @@
 variants nobody tuned it for? (docs/BENCHMARKS.md, "Robustness of the search")
 
     python benchmarks/robustness.py [--n 64] [--seed 7] [--scipy-n 4] [--scipy-processes 2]
-        [--only NAME ...] [--out benchmarks/results/robustness.json]
+        [--only NAME ...] [--reference OLD.json] [--out benchmarks/results/robustness.json]
 
 For every variant of `benchmarks/_variants.py`'s catalogue (penalty sharpness gamma 5-40,
 per-player and shared penalties with theta (1, 1), (5, 5), (1, 5), target speeds 18,
@@ -21,11 +21,19 @@ variant and search: converged %, as good % (converged, and within 0.1 % of the b
 relative to `max(|best|, 1)`, or lower), the worst and median excess of the misses, and
 for the defaults states/s, the single-start (not `confident`) % and distinct equilibria
 per state. Prints a table, writes the JSON and a PNG (`--out` with `.png`).
+
+`--reference OLD.json`: an earlier run of this script on the same `--n` and `--seed`
+(checked): its best known sums (2. and 3. do not depend on `solve`'s defaults) are reused
+and only the defaults are solved; the best known is the lower of the two per state. The
+exhaustive and scipy entries of the JSON are then the reference run's (its quality
+figures against its own best known), and the JSON names the reference run's command and
+source.
 """
 
 import argparse
 import dataclasses
 import datetime
+import json
 import sys
 import time
 from pathlib import Path
@@ -75,7 +83,7 @@ def _quality(totals: np.ndarray, best: np.ndarray) -> dict[str, Any]:
     }
 
 
-def run_variant(variant, args) -> dict[str, Any]:
+def run_variant(variant, args, reference: dict[str, Any] | None = None) -> dict[str, Any]:
     game = variant.game()
     x0 = nash_jax.latin_hypercube(variant.box, args.n, seed=args.seed)
     solve = lambda **kw: _variants.solve_variant(game, x0, variant.own_speed, **kw)  # noqa: E731
@@ -85,13 +93,17 @@ def run_variant(variant, args) -> dict[str, Any]:
     start = time.perf_counter()
     eq = solve()
     second = time.perf_counter() - start
-    guesses = np.concatenate([np.concatenate([np.asarray(t) for t in game.guess_controls()]), GRID])
-    searches = {"defaults": _totals(eq), "exhaustive": _totals(solve(guesses=guesses))}
-    if game.continuation():
-        direct = nash_jax.SolverOptions(continuation=False)
-        searches["exhaustive, no continuation"] = _totals(solve(guesses=guesses, options=direct))
+    searches = {"defaults": _totals(eq)}
+    if reference is None:
+        guesses = np.concatenate([np.concatenate([np.asarray(t) for t in game.guess_controls()]), GRID])
+        searches["exhaustive"] = _totals(solve(guesses=guesses))
+        if game.continuation():
+            direct = nash_jax.SolverOptions(continuation=False)
+            searches["exhaustive, no continuation"] = _totals(solve(guesses=guesses, options=direct))
     best = np.min(np.stack(list(searches.values())), axis=0)
-    m = min(args.scipy_n, args.n)
+    if reference is not None:
+        best = np.minimum(best, np.asarray(reference["best_known_totals"], dtype=float))
+    m = min(args.scipy_n, args.n) if reference is None else 0
     scipy_totals = None
     if m:
         start = time.perf_counter()
@@ -113,6 +125,12 @@ def run_variant(variant, args) -> dict[str, Any]:
         "best_known_totals": best.tolist(),
         "defaults_totals": searches["defaults"].tolist(),
     }
+    if reference is not None:
+        for name, q in reference["quality"].items():
+            if name not in ("defaults", "defaults on the scipy subset"):
+                out["quality"][name] = q
+        if "scipy_seconds" in reference:
+            out["scipy_seconds"] = reference["scipy_seconds"]
     if scipy_totals is not None:
         out["quality"]["scipy rich12 (subset)"] = _quality(scipy_totals, best[:m])
         out["quality"]["defaults on the scipy subset"] = _quality(searches["defaults"][:m], best[:m])
@@ -172,14 +190,29 @@ def main() -> None:
     p.add_argument("--scipy-n", type=int, default=4)
     p.add_argument("--scipy-processes", type=int, default=2)
     p.add_argument("--only", nargs="*", default=None, help="variant names to run")
+    p.add_argument("--reference", type=Path, default=None,
+                   help="an earlier run's JSON (same --n, --seed) whose best known sums to reuse")
     p.add_argument("--out", type=Path, default=Path("benchmarks/results/robustness.json"))
     args = p.parse_args()
     variants = [v for v in _variants.CATALOGUE if not args.only or v.name in args.only]
+    references, reference_run = {}, None
+    if args.reference is not None:
+        old = json.loads(args.reference.read_text())
+        ran = p.parse_args(old["command"].split()[2:])
+        if (ran.n, ran.seed) != (args.n, args.seed):
+            p.error(f"--reference {args.reference} ran --n {ran.n} --seed {ran.seed}, "
+                    f"not --n {args.n} --seed {args.seed}")  # fmt: skip
+        references = {r["variant"]: r for r in old["variants"]}
+        missing = [v.name for v in variants if v.name not in references]
+        if missing:
+            p.error(f"--reference {args.reference} lacks the variant(s) {missing}")
+        reference_run = {"path": str(args.reference), "command": old["command"],
+                         "source": old["source"]}  # fmt: skip
     source = _results.source()
     started = datetime.datetime.now(datetime.timezone.utc).isoformat()
     rows = []
     for v in variants:
-        rows.append(run_variant(v, args))
+        rows.append(run_variant(v, args, references.get(v.name)))
         print(_table(rows[-1:]).splitlines()[-1], flush=True)
     table = _table(rows)
     print("\n" + table)
@@ -189,6 +222,7 @@ def main() -> None:
         "machine": _results.machine(),
         "source": source,
         "as_good_rtol": _variants.AS_GOOD_RTOL,
+        "reference_run": reference_run,
         "table": table,
         "variants": rows,
     })  # fmt: skip

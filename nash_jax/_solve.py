@@ -508,8 +508,9 @@ def solve(
     the condensed shooting system on a coarser grid, plain Newton steps refine the
     converged lanes on the returned one (`SolverOptions`), and per state the converged
     start with the lowest `sum_i V_i` is kept. The starts (docs/SOLVER.md, "The search"):
-    the guesses, in tiers, on the easiest game of `game.continuation()`; every converged
-    one carried through the continuation to `game`; then, for states still unsolved, the
+    the guesses, in tiers, on the easiest game of `game.continuation()`, every converged
+    one carried through the continuation to `game` before the next tier is decided on;
+    then, for states still unsolved, the
     equilibria of their nearest states. Warm starts run Newton on the returned grid
     directly. Enables float64 (`jax_enable_x64`).
 
@@ -598,8 +599,10 @@ def solve(
             its[again] += out[3]
         starts.record(lanes, y, v, r, its, status, ok)
 
-    # 1. cold starts on the easiest game: a later tier runs for every state with fewer
-    # than `min_converged` converged starts
+    # 1. cold starts on the easiest game, 2. every converged one carried through the
+    # harder games (the continuation); a later tier runs for every state with fewer than
+    # `min_converged` starts converged on the game itself (also where the continuation
+    # lost the ones its first tiers found)
     first = 0
     for tier in tiers:
         cols = np.arange(first, first + tier.shape[0])
@@ -614,11 +617,10 @@ def solve(
             slots, mesh, x0[rows], t0[rows], guesses[c],
         )  # fmt: skip
         run(levels[0], lanes, y0)
-    # 2. continuation: every converged start carried through the harder games
-    for level in levels[1:]:
-        lanes = np.flatnonzero(starts.ok.reshape(-1))
-        if lanes.size:
-            run(level, lanes, _take(starts.y, lanes), warm=True)
+        for level in levels[1:]:
+            lanes = lanes[starts.ok.reshape(-1)[lanes]]
+            if lanes.size:
+                run(level, lanes, _take(starts.y, lanes), warm=True)
     # 3. warm starts from the equilibria of the nearest states, for the states that still
     # have fewer than `min_converged` converged starts, while that solves or improves any
     if k and N > 1 and np.any(starts.ok.sum(axis=1) < options.min_converged):

@@ -36,6 +36,7 @@ def test_solve_writes_all_fields(solved, capsys):
         "controls": (N, K, P), "guess_values": (N, S, P), "guess_converged": (N, S),
         "guess_residual": (N, S), "guess_iterations": (N, S), "guesses": (G, P),
         "distinct": (N,), "confident": (N,), "guess_status": (N, S), "guess_source": (N, S),
+        "discretisation_error": (N,),
     }  # fmt: skip
     assert set(FIELDS) <= set(shapes)
     for name, shape in shapes.items():
@@ -237,6 +238,7 @@ def _fake_figure_solve(game, x0, t0=0.0, **kwargs):
         guess_residual=np.zeros((N, 1)), guess_iterations=np.ones((N, 1), int),
         distinct=np.ones(N, int), confident=np.ones(N, bool),
         guess_status=np.zeros((N, 1), np.int8), guess_source=np.full((N, 1), -1),
+        discretisation_error=np.zeros(N),
     )  # fmt: skip
 
 

@@ -85,15 +85,14 @@ class IntersectionGame(AbstractGame):
     def guess_controls(self):
         dtype = self.horizon.dtype
         if self.n_players == 2:
-            # SPEC.md's seven constant-acceleration guesses, in two tiers: first the two
-            # "hard passes" (one player speeds up hard while the other brakes), of all 21
-            # pairs of the seven the one that lost the fewest lowest-cost equilibria over
-            # the variants of benchmarks/robustness.py and the authors' released data
-            # (docs/SOLVER.md, "The search"); the other five (one player goes first, both
-            # cruise, both speed up or slow down) run only for the states where neither
-            # of those converged.
-            first = jnp.asarray([(10, -5), (-5, 10)], dtype=dtype)
-            rest = jnp.asarray([(5, -5), (-5, 5), (0, 0), (5, 5), (-5, -5)], dtype=dtype)
+            # SPEC.md's seven constant-acceleration guesses, in two tiers. "Player 1 goes
+            # first" and "player 2 goes first" found the lowest-cost equilibrium of all
+            # seven on 127 of 128 Latin-hypercube states of X0
+            # (benchmarks/guess_calibration.py, docs/SOLVER.md); the other
+            # five (both cruise, hard pass, both speed up or slow down) run only for the
+            # states where neither of those converged.
+            first = jnp.asarray([(5, -5), (-5, 5)], dtype=dtype)
+            rest = jnp.asarray([(0, 0), (10, -5), (-5, 10), (5, 5), (-5, -5)], dtype=dtype)
             return first, rest
         # Everyone cruises, or one player brakes while the others speed up; then one
         # player goes first while the others brake, for each player. (Measured on the two
