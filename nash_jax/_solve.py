@@ -510,9 +510,8 @@ def solve(
     start with the lowest `sum_i V_i` is kept. The starts (docs/SOLVER.md, "The search"):
     the guesses, in tiers, on the easiest game of `game.continuation()`, every converged
     one carried through the continuation to `game` before the next tier is decided on;
-    then, for states still unsolved, the
-    equilibria of their nearest states. Warm starts run Newton on the returned grid
-    directly. Enables float64 (`jax_enable_x64`).
+    then, for states still unsolved, the equilibria of their nearest states. Warm starts
+    run Newton on the returned grid directly. Enables float64 (`jax_enable_x64`).
 
     **Arguments:**
     - `game`: the game, e.g. `nash_jax.intersection()`.
