@@ -13,6 +13,8 @@ import io
 import json
 import os
 import tempfile
+import zipfile
+import zlib
 from pathlib import Path
 from typing import Any
 
@@ -143,7 +145,9 @@ def load_equilibria(path: str | os.PathLike) -> tuple[Equilibria, dict[str, Any]
     (with the saved guesses under `metadata["guesses"]`).
 
     **Raises:** `FileNotFoundError` if there is no such file; `ValueError` if it is not
-    an equilibria file (no metadata, wrong format tag, or a missing field).
+    an equilibria file (no metadata, wrong format tag, a missing field), if an entry is
+    damaged (it fails to inflate or its CRC-32 does not match), or if the arrays disagree
+    in their number of states.
     """
     path = Path(path)
     if not path.is_file():
@@ -155,27 +159,44 @@ def load_equilibria(path: str | os.PathLike) -> tuple[Equilibria, dict[str, Any]
     with data:
         if "metadata" not in data.files:
             raise ValueError(f"{path} has no `metadata` entry: not written by nash-jax solve")
-        metadata = json.loads(str(data["metadata"]))
-        if metadata.get("format") != FORMAT:
-            raise ValueError(
-                f"{path}: unknown format {metadata.get('format')!r}, expected {FORMAT!r}"
-            )
-        arrays = {name: data[name] for name in FIELDS if name in data.files}
-        if not any(name in arrays for name in SEARCH_FIELDS):
-            arrays.update(_search_fields(arrays))  # written before they existed
-        if "discretisation_error" not in arrays:  # not estimated before it existed
-            arrays["discretisation_error"] = np.full(np.shape(arrays["converged"]), np.nan)
-        missing = [name for name in FIELDS if name not in arrays]
-        if missing:
-            raise ValueError(f"{path} lacks the Equilibria field(s) {missing}")
-        eq = Equilibria(**arrays)
-        if "guesses" in data.files:
-            metadata["guesses"] = data["guesses"].tolist()
+        try:  # reading an entry inflates it: a damaged one fails here
+            metadata = json.loads(str(data["metadata"]))
+            if not isinstance(metadata, dict):
+                raise ValueError("the metadata is not a JSON object")
+            if metadata.get("format") != FORMAT:
+                raise ValueError(f"unknown format {metadata.get('format')!r}, expected {FORMAT!r}")
+            arrays = {name: data[name] for name in FIELDS if name in data.files}
+            guesses = data["guesses"].tolist() if "guesses" in data.files else None
+        except (ValueError, OSError, EOFError, KeyError, zipfile.BadZipFile, zlib.error) as e:
+            raise ValueError(f"{path}: unreadable ({e})") from None
+    missing = [name for name in FIELDS if name not in arrays and name not in _DERIVED]
+    if missing:
+        raise ValueError(f"{path} lacks the Equilibria field(s) {missing}")
+    n = np.shape(arrays["x0"])[0] if np.ndim(arrays["x0"]) == 2 else None
+    wrong = [k for k, a in arrays.items() if n is None or np.ndim(a) < 1 or np.shape(a)[0] != n]
+    if wrong:
+        raise ValueError(
+            f"{path}: the arrays do not share one leading axis of states (x0 has shape "
+            f"{np.shape(arrays['x0'])}; {', '.join(f'{k} {np.shape(arrays[k])}' for k in wrong)})"
+        )
+    if not any(name in arrays for name in SEARCH_FIELDS):
+        arrays.update(_search_fields(arrays))  # written before they existed
+    if "discretisation_error" not in arrays:  # not estimated before it existed
+        arrays["discretisation_error"] = np.full(np.shape(arrays["converged"]), np.nan)
+    missing = [name for name in FIELDS if name not in arrays]
+    if missing:
+        raise ValueError(f"{path} lacks the Equilibria field(s) {missing}")
+    eq = Equilibria(**arrays)
+    if guesses is not None:
+        metadata["guesses"] = guesses
     return eq, metadata
 
 
 SEARCH_FIELDS = ("distinct", "confident", "guess_status", "guess_source")
 """The `Equilibria` fields files of older versions lack; `load_equilibria` derives them."""
+
+_DERIVED = (*SEARCH_FIELDS, "discretisation_error")
+"""Fields `load_equilibria` fills in where a file of an older version lacks them."""
 
 
 def _search_fields(arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray]:

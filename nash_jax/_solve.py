@@ -446,9 +446,29 @@ def _run_newton(game, options, active, mesh, x0, t0, y, slots, progress, states,
     return y, iterations, status
 
 
+def _floats(name: str, a) -> np.ndarray:
+    try:
+        return np.asarray(a, dtype=float)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"solve: `{name}` must be an array of real numbers ({e})") from None
+
+
 def _check_inputs(game: AbstractGame, x0, t0, guesses):
+    traced = [
+        name for name, a in (("x0", x0), ("t0", t0), ("guesses", guesses))
+        if any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(a))
+    ]  # fmt: skip
+    if traced or any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(game)):
+        raise TypeError(
+            f"solve: called under a JAX transformation (`jax.grad`, `jax.jit`, `jax.vmap`; "
+            f"traced: {', '.join(traced) or 'the game'}). `solve` is a host-side search "
+            "(a different number of Newton steps and starts per state) and cannot be traced. "
+            "For derivatives of equilibria use `nash_jax.differentiable_equilibria` (warm-"
+            "started from `solve`'s result: differentiable in x0, t0 and the game) or "
+            "`nash_jax.value_gradients`; call `solve` outside the transformation"
+        )
     n = game.state_dim
-    x0 = np.asarray(x0, dtype=float)
+    x0 = _floats("x0", x0)
     shape = x0.shape
     if x0.ndim == 1:
         x0 = x0[None]
@@ -459,7 +479,7 @@ def _check_inputs(game: AbstractGame, x0, t0, guesses):
     if not np.all(np.isfinite(x0)):
         raise ValueError("solve: `x0` must be finite (no NaN or inf)")
     T = float(game.horizon)
-    t0 = np.asarray(t0, dtype=float)
+    t0 = _floats("t0", t0)
     if t0.ndim == 0:
         t0 = np.full(x0.shape[0], float(t0))
     if t0.shape != (x0.shape[0],):
@@ -470,13 +490,20 @@ def _check_inputs(game: AbstractGame, x0, t0, guesses):
         raise ValueError(f"solve: `t0` must lie in [0, T) = [0, {T}), got {t0}")
     if guesses is None:
         guesses = game.guess_controls()
+    if not isinstance(guesses, (tuple, list)):
+        guesses = _floats("guesses", guesses)
+        if guesses.ndim != 2:
+            raise ValueError(
+                f"solve: `guesses` must have shape (G, {game.n_players}) with G >= 1 (or be a "
+                f"sequence of such tiers), got shape {guesses.shape}"
+            )
     if len(guesses) == 0:
         raise ValueError(f"solve: `guesses` must hold at least one guess of shape ({game.n_players},)")
     if not isinstance(guesses, (tuple, list)) or np.ndim(guesses[0]) == 1:
         guesses = (guesses,)  # one array of guesses: a single tier
     tiers = []
     for tier in guesses:
-        tier = np.asarray(tier, dtype=float)
+        tier = _floats("guesses", tier)
         if tier.ndim != 2 or tier.shape[1] != game.n_players or tier.shape[0] == 0:
             raise ValueError(
                 f"solve: `guesses` must have shape (G, {game.n_players}) with G >= 1 (or be "
@@ -538,7 +565,9 @@ def solve(
     **Returns:** an `Equilibria` with a leading axis of `N` (also for one state).
 
     **Raises:** `ValueError` for a wrong shape, a non-finite entry, `t0` outside `[0, T)`,
-    or a `game.continuation()` whose games differ from `game` in structure.
+    or a `game.continuation()` whose games differ from `game` in structure; `TypeError`
+    under `jax.grad` / `jax.jit` / `jax.vmap` (the search runs on the host: see
+    `differentiable_equilibria` for derivatives).
     """
     enable_x64()
     if batch_size is not None and (

@@ -5,15 +5,18 @@
     nash-jax plot --dataset DIR --out OUT_DIR_OR_PNG [--grid 15] [--split train]
     nash-jax data --out DIR [...];  nash-jax data inspect DIR
 
-`main(argv)` returns the exit code: 0 on success, 2 for bad input (a clear message on
-stderr). Failed (unconverged) states are data, not errors: `solve` lists every one of them
+`main(argv)` returns the exit code: 0 on success, 2 for bad input, an unreadable input or
+an unwritable output (a clear message on stderr; outputs are checked writable before any
+work starts). Failed (unconverged) states are data, not errors: `solve` lists every one of them
 and still exits 0.
 """
 
 import argparse
 import importlib
 import json
+import os
 import sys
+import tempfile
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -33,14 +36,48 @@ class _UsageError(Exception):
     """Bad input found after parsing; reported as `nash-jax: error: ...`, exit code 2."""
 
 
-def _positive_int(text: str) -> int:
+def _integer(text: str, minimum: int) -> int:
+    """An integer from `text`, `>= minimum`."""
     try:
         value = int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    if value < minimum:
+        raise argparse.ArgumentTypeError(f"must be an integer >= {minimum}, got {value}")
     return value
+
+
+def _positive_int(text: str) -> int:
+    return _integer(text, 1)
+
+
+def _nonnegative_int(text: str) -> int:
+    return _integer(text, 0)
+
+
+def writable_directory(path: Path, flag: str) -> Path:
+    """`path` as an output directory, created if missing and checked writable (a probe
+    file is created and removed), before any work; `_UsageError` naming `flag` if it is
+    a file or cannot be written."""
+    if path.exists() and not path.is_dir():
+        raise _UsageError(f"{flag} {str(path)!r} exists and is not a directory")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(prefix=".nash-jax-probe.", dir=path)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as e:
+        raise _UsageError(f"{flag} {str(path)!r}: cannot write there ({e.strerror or e})") from None
+    return path
+
+
+def writable_file(path: Path, flag: str) -> Path:
+    """`path` as an output file (replaced if it exists): its directory created if missing
+    and checked writable before any work; `_UsageError` naming `flag` otherwise."""
+    if path.is_dir():
+        raise _UsageError(f"{flag} {str(path)!r} is a directory")
+    writable_directory(path.parent, flag)
+    return path
 
 
 def _grid_points(text: str) -> int:
@@ -94,7 +131,7 @@ def _parser() -> argparse.ArgumentParser:
         "guesses, and write the equilibria to an .npz file.",
     )
     s.add_argument("--n", type=_positive_int, required=True, help="number of initial states")
-    s.add_argument("--seed", type=int, default=0, help="Latin-hypercube seed (default 0)")
+    s.add_argument("--seed", type=_nonnegative_int, default=0, help="Latin-hypercube seed (default 0)")
     s.add_argument("--out", type=Path, required=True, help="output .npz file")
     s.add_argument("--t0", type=_finite_float, default=0.0,
                    help="initial time in [0, T) (default 0.0)")  # fmt: skip
@@ -148,7 +185,7 @@ def _parser() -> argparse.ArgumentParser:
                    help="build only this split (repeatable; default all four)")  # fmt: skip
     d.add_argument("--n", type=_positive_int, default=None,
                    help="size of every selected split (default the paper's)")  # fmt: skip
-    d.add_argument("--seed", type=int, default=None,
+    d.add_argument("--seed", type=_nonnegative_int, default=None,
                    help="seed of every selected split (default its own, PAPER_SEEDS)")  # fmt: skip
     d.add_argument("--shard-size", type=_positive_int, default=256,
                    help="states per shard (default 256)")  # fmt: skip
@@ -218,6 +255,7 @@ def _solve(args: argparse.Namespace) -> int:
     T = float(game.horizon)
     if not 0.0 <= args.t0 < T:
         raise _UsageError(f"--t0 must lie in [0, T) = [0, {T:g}), got {args.t0:g}")
+    writable_file(args.out, "--out")
     options = nash_jax.SolverOptions()
     tiers = game.guess_controls()
     guesses = np.concatenate([np.asarray(t) for t in tiers])
@@ -320,6 +358,7 @@ def _plot(args: argparse.Namespace) -> int:
     out = args.out if args.out is not None else args.path.with_suffix(".png")
     if out.suffix.lower() != ".png":
         raise _UsageError(f"--out must name a .png file, got {str(out)!r}")
+    writable_file(out, "--out")
     zone = collision_zone_from_metadata(metadata)
     try:
         plot_trajectories(eq, zone, out, color_by=args.color_by,
@@ -355,6 +394,10 @@ def _plot_dataset(args: argparse.Namespace) -> int:
         raise _UsageError(str(e)) from None
     if args.split not in ds.splits:
         raise _UsageError(f"no split {args.split!r} in {args.dataset} (splits: {', '.join(ds.splits)})")
+    if args.out.suffix:
+        writable_file(args.out, "--out")
+    else:
+        writable_directory(args.out, "--out")
     n = 2 * grid * grid
     print(f"nash-jax plot: Fig. 2 of {args.dataset} (split {args.split}); slices "
           f"{grid} x {grid} x 2 = {n} states", file=sys.stderr)  # fmt: skip
@@ -394,6 +437,7 @@ def _data(args: argparse.Namespace) -> int:
         return _data_inspect(Path(args.words[1]))
     if args.out is None:
         raise _UsageError("--out DIR is required to build a dataset")
+    writable_directory(args.out, "--out")
     splits = _dataset.paper_splits()
     if args.split:
         splits = tuple(s for s in splits if s.name in args.split)
@@ -528,7 +572,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     **Arguments:**
     - `argv`: the arguments after the program name; default `sys.argv[1:]`.
 
-    **Returns:** the exit code: 0 on success, 2 for bad input.
+    **Returns:** the exit code: 0 on success, 2 for bad input, an unreadable input or an
+    unwritable output (the message on stderr; docs/CLI.md, "Exit codes").
     """
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = _parser()
@@ -545,7 +590,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command == "plot":
             return _plot(args)
         return args.handler(args)
-    except _UsageError as e:
+    except (_UsageError, ValueError, OSError) as e:
+        # every expected failure: bad input found after parsing (`_UsageError`), input the
+        # library refuses (`ValueError`: the functions name the argument and what is
+        # accepted), a file that cannot be read or written (`OSError`)
         print(f"nash-jax {args.command}: error: {e}", file=sys.stderr)
         return EXIT_USAGE
 

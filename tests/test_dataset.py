@@ -13,13 +13,17 @@ from __future__ import annotations
 import json
 import shutil
 import threading
+from pathlib import Path
 
 import jax
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 import nash_jax
 from nash_jax import data
+from nash_jax import data as data_module  # `data` is hypothesis's argument name below
 from nash_jax.data import _dataset
 
 OPTIONS = nash_jax.SolverOptions()
@@ -455,7 +459,9 @@ def test_format_1_datasets_still_load_and_are_never_resumed(with_surplus, free, 
     before = {p.name: p.read_bytes() for p in path_1.iterdir()}
     with pytest.raises(ValueError, match=r"format 'nash_jax\.dataset/1'.*new directory"):
         data.generate_dataset(path_1, free, POOL, options=OPTIONS, shard_size=SHARD)
-    assert {p.name: p.read_bytes() for p in path_1.iterdir()} == before
+    # untouched, but for the (empty) lock file the refusal was decided under
+    after = {p.name: p.read_bytes() for p in path_1.iterdir()}
+    assert after.pop(_dataset.LOCK) == b"" and after == before
 
 
 def test_shards_with_and_without_structure_never_mix(built, free, tmp_path, monkeypatch) -> None:
@@ -520,3 +526,114 @@ def test_two_processes_build_the_uninterrupted_dataset(built, free, tmp_path) ->
     for k in (0, 1):  # every process reports every shard once, with its owner
         assert sorted(e["file"] for e in seen[k]) == sorted(order)
         assert all(e["process"] == owner[e["file"]] and not e["skipped"] for e in seen[k])
+
+
+def test_concurrent_writers_of_two_configurations_never_mix(built, free, tmp_path) -> None:
+    """Two runs with different seeds started together on one directory: the second to
+    take the directory's lock is refused before it solves anything, and the directory
+    holds exactly the first one's dataset (the uninterrupted run's files)."""
+    path_a, manifest_a, _ = built
+    path = tmp_path / "both"
+    other = (data.SplitSpec("train", 4, seed=8), *SPLITS[1:])
+    results, errors = {}, {}
+    barrier = threading.Barrier(2)
+
+    def run(name, splits):
+        barrier.wait()
+        try:
+            results[name] = data.generate_dataset(path, free, splits, options=OPTIONS, shard_size=SHARD)
+        except ValueError as e:
+            errors[name] = e
+
+    threads = [threading.Thread(target=run, args=a) for a in (("a", SPLITS), ("b", other))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(results) == 1 and len(errors) == 1, (results, errors)
+    assert "another configuration" in str(next(iter(errors.values())))
+    winner = next(iter(results))
+    loaded = data.load_dataset(path, free)  # every shard of the one configuration
+    config_sha = _dataset._config_sha256(loaded.manifest["config"])
+    for p in path.glob("*.npz"):
+        with np.load(p) as shard:
+            assert json.loads(str(shard["meta"]))["config_sha256"] == config_sha
+    if winner == "a":
+        assert results["a"] == manifest_a
+        for p in path_a.glob("*.npz"):
+            assert (path / p.name).read_bytes() == p.read_bytes()
+    else:
+        assert loaded.manifest["config"]["splits"][0]["seed"] == 8
+
+
+def test_stale_temporary_files_of_killed_writers_are_removed(built, free, tmp_path) -> None:
+    import os
+    import time
+
+    path_a, manifest_a, _ = built
+    path = tmp_path / "stale"
+    shutil.copytree(path_a, path)
+    stale, fresh = path / ".manifest.json.abc123.tmp", path / ".train-00000.npz.def456.tmp"
+    for p in (stale, fresh):
+        p.write_bytes(b"partial")
+    old = time.time() - _dataset.STALE_TEMPORARY_SECONDS - 60
+    os.utime(stale, (old, old))
+    assert _generate(path, free)[0] == manifest_a
+    assert not stale.exists() and fresh.exists()  # a fresh one may be another writer's
+
+
+def test_an_existing_file_as_the_dataset_directory_is_refused(free, tmp_path) -> None:
+    path = tmp_path / "a-file"
+    path.write_text("x")
+    with pytest.raises(ValueError, match="exists and is not a directory"):
+        _generate(path, free)
+
+
+_JSON = st.recursive(
+    st.none() | st.booleans() | st.integers(-3, 3) | st.floats(allow_nan=False) | st.text(max_size=4),
+    lambda inner: st.lists(inner, max_size=3) | st.dictionaries(st.text(max_size=4), inner, max_size=3),
+    max_leaves=6,
+)
+
+
+def _paths(value, prefix=()):
+    """Every path to a value inside nested dicts and lists."""
+    yield prefix
+    if isinstance(value, dict):
+        for k, v in value.items():
+            yield from _paths(v, (*prefix, k))
+    elif isinstance(value, list):
+        for i, v in enumerate(value):
+            yield from _paths(v, (*prefix, i))
+
+
+@settings(max_examples=60, deadline=None)
+@given(data=st.data())
+def test_damaged_manifests_load_intact_or_raise_value_error(built, free, data) -> None:
+    """Any value of the manifest replaced by another JSON value, or removed: `load_dataset`
+    raises `ValueError` naming the problem, or loads exactly the dataset (the value was
+    one it does not read, e.g. a count it does not check)."""
+    import tempfile
+
+    path_a, manifest_a, _ = built
+    reference = data_module.load_dataset(path_a, free)
+    manifest = json.loads(json.dumps(manifest_a))
+    where = data.draw(st.sampled_from([p for p in _paths(manifest) if p]), label="path")
+    parent = manifest
+    for key in where[:-1]:
+        parent = parent[key]
+    if data.draw(st.booleans(), label="remove") and isinstance(parent, dict):
+        del parent[where[-1]]
+    else:
+        parent[where[-1]] = data.draw(_JSON, label="value")
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp) / "ds"
+        shutil.copytree(path_a, root)
+        (root / "manifest.json").write_text(json.dumps(manifest))
+        try:
+            loaded = data_module.load_dataset(root, free)
+        except ValueError:
+            return
+        for name in reference.splits:
+            for key, a in reference[name].items():
+                np.testing.assert_array_equal(loaded[name][key], a, err_msg=f"{name}.{key}")

@@ -105,3 +105,100 @@ def test_bad_input_exits_2(trained, patched, tmp_path, capsys) -> None:
     assert "corrupted or truncated" in capsys.readouterr().err
     assert cli.main(["evaluate", "--model", str(out), "--data", str(patched), "--split", "nope"]) == 2
     assert "no split 'nope'" in capsys.readouterr().err
+
+
+TRAIN = ["--model", "value", "--n-train", "5", "--runs", "2", "--max-epochs", "30", "--no-progress"]
+
+
+def _payload(path):
+    return path.read_bytes().partition(b"\n")[2]
+
+
+def test_a_killed_train_resumes_to_the_same_models(trained, patched, tmp_path, monkeypatch) -> None:
+    """`nash-jax train` killed after its second chunk, then rerun: it resumes from the
+    saved state and writes the models and curves of the uninterrupted run (the
+    `trained` fixture: the same arguments, one chunk per 5 epochs here, the same 30)."""
+    from nash_jax.learn import _cli as learn_cli, _train
+
+    uninterrupted = tmp_path / "a"
+    argv = ["train", "--data", str(patched), *TRAIN, "--chunk-epochs", "5"]
+    assert cli.main([*argv, "--out", str(uninterrupted)]) == 0
+    out = tmp_path / "b"
+    monkeypatch.setattr(learn_cli, "CHECKPOINT_SECONDS", 0.0)
+    chunk, calls = _train._chunk_many, []
+
+    def killed_on_the_third(*a):
+        calls.append(1)
+        if len(calls) == 3:
+            raise KeyboardInterrupt  # stands for the kill
+        return chunk(*a)
+
+    monkeypatch.setattr(_train, "_chunk_many", killed_on_the_third)
+    with pytest.raises(KeyboardInterrupt):
+        cli.main([*argv, "--out", str(out)])
+    assert (out / learn_cli.PROGRESS_FILE).is_file() and not (out / "models.eqx").exists()
+    calls.clear()
+    monkeypatch.setattr(_train, "_chunk_many", lambda *a: calls.append(1) or chunk(*a))
+    assert cli.main([*argv, "--out", str(out)]) == 0
+    assert len(calls) == 4  # chunks 3-6 of 6
+    assert _payload(out / "models.eqx") == _payload(uninterrupted / "models.eqx")
+    with np.load(out / "history.npz") as h, np.load(uninterrupted / "history.npz") as g:
+        for key in g.files:
+            np.testing.assert_array_equal(h[key], g[key])
+    assert not (out / learn_cli.PROGRESS_FILE).exists()
+
+
+def test_evaluate_refuses_models_of_another_game_or_summary(trained, patched, tmp_path, capsys) -> None:
+    import shutil
+
+    import jax
+
+    from nash_jax._io import game_metadata
+    from nash_jax.learn import _checkpoint, _models
+
+    other = nash_jax.intersection(theta=1.0, gamma=4.0)
+    for kind in ("costate", "value"):
+        models = _models.make_models(kind, other, None, jax.random.split(jax.random.key(0), 2))
+        path = tmp_path / f"{kind}.eqx"
+        _checkpoint.save_models(path, models, metadata={"game": game_metadata(other)})
+        assert cli.main(["evaluate", "--model", str(path), "--data", str(patched)]) == 2
+        err = capsys.readouterr().err
+        assert "trained on another game" in err and "gamma" in err and "theta" in err
+        assert not (tmp_path / "evaluation.json").exists()
+    _, out = trained
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    summary = json.loads((copy / "train.json").read_text())
+    (copy / "train.json").write_text(json.dumps({**summary, "kind": "costate"}))
+    assert cli.main(["evaluate", "--model", str(copy), "--data", str(patched)]) == 2
+    assert "not from one training" in capsys.readouterr().err
+
+
+def test_retraining_removes_the_previous_models_evaluation(trained, patched, tmp_path) -> None:
+    out = tmp_path / "m"
+    argv = ["train", "--data", str(patched), *TRAIN, "--out", str(out)]
+    assert cli.main(argv) == 0
+    assert cli.main(["evaluate", "--model", str(out), "--data", str(patched)]) == 0
+    assert (out / "evaluation.json").is_file() and (out / "evaluation.png").is_file()
+    assert cli.main([*argv[:-1], str(out), "--seed", "1"]) == 0
+    assert not (out / "evaluation.json").exists() and not (out / "evaluation.png").exists()
+
+
+@pytest.mark.parametrize("command", ["train", "evaluate"])
+def test_unwritable_outputs_are_refused_before_any_work(command, trained, patched, tmp_path, monkeypatch, capsys) -> None:
+    from nash_jax.learn import _closed_loop, _train
+
+    def work(*a, **k):
+        raise AssertionError("work started before the output was checked")
+
+    monkeypatch.setattr(_train, "train_many", work)
+    monkeypatch.setattr(_closed_loop, "closed_loop", work)
+    blocked = tmp_path / "blocked"
+    blocked.write_text("a file")
+    if command == "train":
+        argv = ["train", "--data", str(patched), *TRAIN, "--out", str(blocked / "m")]
+    else:
+        argv = ["evaluate", "--model", str(trained[1]), "--data", str(patched), "--out", str(blocked)]
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err
+    assert "--out" in err and str(blocked) in err

@@ -162,6 +162,57 @@ def test_stopped_runs_leave_the_batch(game, split, validation, monkeypatch, shri
     assert np.all(np.isfinite(curve[[1, 3, 4], :20])) and np.all(np.isnan(curve[[1, 3, 4], 20:]))
 
 
+class _Killed(Exception):
+    """Stands for a kill between two chunks."""
+
+
+@pytest.mark.parametrize("shrink", [True, False])
+def test_a_killed_training_resumes_to_the_uninterrupted_result(game, split, validation, tmp_path, shrink) -> None:
+    s = learn.training_set(split, game, TIMES, indices=[0])
+    curves = ["valley", "zigzag", "valley", "zigzag", "zigzag"]
+    args = (learn.stack_models([_scalar(c) for c in curves]), learn.stack_sets([s] * 5), validation,
+            learn.TrainOptions(max_epochs=1000, patience=10, chunk_epochs=16, shrink_batch=shrink))  # fmt: skip
+    out, h = learn.train_many(*args)
+    path = tmp_path / "progress.eqx"
+    for kill_after in (1, 3):  # before the zigzag runs stop (epoch 20), and after (shrunk batch)
+        path.unlink(missing_ok=True)
+        chunks = []
+
+        def kill(*a):
+            chunks.append(a[0])
+            if len(chunks) == kill_after:
+                raise _Killed
+
+        with pytest.raises(_Killed):
+            learn.train_many(*args, progress=kill, checkpoint=path, checkpoint_seconds=0.0)
+        seen = []
+        again, h2 = learn.train_many(*args, progress=lambda *a: seen.append(a[0]), checkpoint=path)
+        assert seen[0] == chunks[-1] + 16  # went on from the last chunk before the kill
+        np.testing.assert_array_equal(np.asarray(again.p), np.asarray(out.p))
+        for a, b in zip(jax.tree.leaves(h2), jax.tree.leaves(h)):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # the finished state is on disk: a rerun returns it without training
+    seen = []
+    done, _ = learn.train_many(*args, progress=lambda *a: seen.append(a), checkpoint=path)
+    assert seen == [] and np.array_equal(np.asarray(done.p), np.asarray(out.p))
+
+
+def test_a_checkpoint_of_another_training_is_refused(game, split, validation, tmp_path) -> None:
+    s = learn.training_set(split, game, TIMES, indices=[0])
+    opts = learn.TrainOptions(max_epochs=32, patience=10, chunk_epochs=16)
+    path = tmp_path / "progress.eqx"
+    learn.train_many(learn.stack_models([_scalar("valley")]), learn.stack_sets([s]), validation, opts,
+                     checkpoint=path)  # fmt: skip
+    other = learn.TrainOptions(max_epochs=32, patience=10, chunk_epochs=16, learning_rate=0.02)
+    with pytest.raises(ValueError, match="another training"):
+        learn.train_many(learn.stack_models([_scalar("valley")]), learn.stack_sets([s]), validation, other,
+                         checkpoint=path)  # fmt: skip
+    path.write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="not a readable training checkpoint"):
+        learn.train_many(learn.stack_models([_scalar("valley")]), learn.stack_sets([s]), validation, opts,
+                         checkpoint=path)  # fmt: skip
+
+
 # ---------------------------------------------------------------------------------------
 # Real models
 # ---------------------------------------------------------------------------------------

@@ -200,7 +200,66 @@ def _read_manifest(root: Path) -> dict:
     if not isinstance(manifest, dict) or manifest.get("format") not in FORMATS:
         got = manifest.get("format") if isinstance(manifest, dict) else None
         raise ValueError(f"{path}: unknown format {got!r}, expected one of {list(FORMATS)}")
+    for key in ("config", "splits"):
+        if not isinstance(manifest.get(key), dict):
+            raise ValueError(f"{path}: not a nash_jax dataset manifest (no `{key}` object)")
+    for name, record in manifest["splits"].items():
+        if not isinstance(record, dict) or not isinstance(record.get("shards", []), list):
+            raise ValueError(f"{path}: split {name!r} is not a manifest record")
     return manifest
+
+
+LOCK = ".lock"
+"""The file of a dataset directory that `generate_dataset` locks (`fcntl.flock`) while it
+checks the directory's configuration against its own and claims the directory for it."""
+
+STALE_TEMPORARY_SECONDS = 600.0
+"""A temporary file (`.NAME.*.tmp`, from an atomic write) this much older than now was left
+by a killed process (the writes themselves take far less); `generate_dataset` removes it."""
+
+
+def _claim(root: Path, manifest: dict) -> None:
+    """Check that `root` holds no dataset of another configuration or format, and, where it
+    holds none yet, write `manifest` (no shards yet) as its manifest, all under an
+    exclusive `fcntl` lock of `root / LOCK`: of two runs started together on one directory
+    with different configurations, the second is refused (`ValueError`) instead of both
+    writing shards. Runs of the same configuration join: every shard is a function of the
+    configuration and its place in the plan, written atomically, so they write the same
+    bytes. Stale temporary files of killed writers are removed."""
+    import fcntl
+
+    if root.exists() and not root.is_dir():
+        raise ValueError(f"generate_dataset: {root} exists and is not a directory")
+    root.mkdir(parents=True, exist_ok=True)
+    with open(root / LOCK, "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            now = time.time()
+            for tmp in root.glob(".*.tmp"):
+                try:
+                    if now - tmp.stat().st_mtime > STALE_TEMPORARY_SECONDS:
+                        tmp.unlink()
+                except FileNotFoundError:  # another process removed or renamed it
+                    pass
+            if not (root / MANIFEST).exists():
+                _write_manifest(root, manifest)
+                return
+            old = _read_manifest(root)
+            if old["format"] != FORMAT:
+                raise ValueError(
+                    f"generate_dataset: {root} holds a dataset of format {old['format']!r} "
+                    f"(shards without the co-state structure arrays); this version writes "
+                    f"{FORMAT!r} and never mixes the two in one dataset. The old dataset stays "
+                    "readable with load_dataset; generate into a new directory"
+                )
+            diff = _differences(old.get("config"), manifest["config"])
+            if diff:
+                raise ValueError(
+                    f"generate_dataset: {root} holds a dataset of another configuration "
+                    f"({'; '.join(diff)}); use a new directory"
+                )
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
 
 
 def _config_sha256(config: dict) -> str:
@@ -525,22 +584,6 @@ def generate_dataset(
     config_sha = _config_sha256(config)
     structure = config["structure"]
 
-    root.mkdir(parents=True, exist_ok=True)
-    if (root / MANIFEST).exists():
-        old = _read_manifest(root)
-        if old["format"] != FORMAT:
-            raise ValueError(
-                f"generate_dataset: {root} holds a dataset of format {old['format']!r} "
-                f"(shards without the co-state structure arrays); this version writes "
-                f"{FORMAT!r} and never mixes the two in one dataset. The old dataset stays "
-                "readable with load_dataset; generate into a new directory"
-            )
-        diff = _differences(old.get("config"), config)
-        if diff:
-            raise ValueError(
-                f"generate_dataset: {root} holds a dataset of another configuration "
-                f"({'; '.join(diff)}); use a new directory"
-            )
     manifest = {"format": FORMAT, "config": config, "splits": {}}
     records: dict[str, dict] = {}
     planned: dict[str, list[_Shard]] = {}
@@ -562,6 +605,7 @@ def generate_dataset(
         }
         manifest["splits"][spec.name] = records[spec.name]
         planned[spec.name] = []
+    _claim(root, manifest)
     specs = {spec.name: spec for spec in splits}
     next_index = 0  # position in the plan, for `shard_owner`
 
@@ -798,56 +842,65 @@ def load_dataset(
                 f"load_dataset: {root} was generated for another game ({'; '.join(diff)})"
             )
     splits: dict[str, dict[str, np.ndarray]] = {}
-    for name, record in manifest.get("splits", {}).items():
-        if not record.get("complete"):
-            raise ValueError(
-                f"load_dataset: split {name!r} of {root} is incomplete "
-                f"({record.get('kept')} of {record.get('requested')} kept so far); rerun "
-                "generate_dataset with the same arguments to finish it"
-            )
-        parts: list[dict[str, np.ndarray]] = []
-        for entry in record["shards"]:
-            file = root / entry["file"]
-            if not file.is_file():
-                raise ValueError(f"load_dataset: shard {entry['file']} of split {name!r} is missing")
-            sha = _sha256(file)
-            if sha != entry["sha256"]:
+    try:
+        for name, record in manifest.get("splits", {}).items():
+            if not record.get("complete"):
                 raise ValueError(
-                    f"load_dataset: shard {entry['file']} of split {name!r} is corrupted "
-                    f"(SHA-256 {sha}, manifest {entry['sha256']})"
+                    f"load_dataset: split {name!r} of {root} is incomplete "
+                    f"({record.get('kept')} of {record.get('requested')} kept so far); rerun "
+                    "generate_dataset with the same arguments to finish it"
                 )
-            with np.load(file, allow_pickle=False) as data:
-                arrays = {k: data[k] for k in data.files}
-            meta = json.loads(str(arrays.pop("meta")))
-            if meta.get("split") != name or meta.get("shard") != entry["shard"]:
-                raise ValueError(f"load_dataset: shard {entry['file']} holds {meta.get('split')!r} shard {meta.get('shard')}")
-            if meta.get("format", FORMAT_1) != fmt or meta.get("config_sha256") != config_sha:
-                raise ValueError(
-                    f"load_dataset: shard {entry['file']} of split {name!r} was written for "
-                    f"another dataset (format {meta.get('format')!r}, configuration hash "
-                    f"{meta.get('config_sha256')}; manifest: {fmt!r}, {config_sha})"
-                )
-            if structure and not set(STRUCTURE_FIELDS) <= set(arrays):
-                raise ValueError(
-                    f"load_dataset: shard {entry['file']} of split {name!r} lacks the "
-                    f"co-state structure arrays {list(STRUCTURE_FIELDS)}"
-                )
-            status = np.array(arrays["status"])
-            if fmt == FORMAT:  # surplus is the manifest's: the first `kept` kept ones stay
-                kept = np.flatnonzero(status == KEPT)
-                if kept.size != entry["kept"] + entry["surplus"]:
-                    raise ValueError(f"load_dataset: shard {entry['file']}: kept count differs from the manifest")
-                status[kept[entry["kept"]:]] = SURPLUS
-                arrays["status"] = status
-            for key, code in (("kept", KEPT), ("failed", NOT_CONVERGED), ("collided", COLLISION), ("surplus", SURPLUS)):
-                if int(np.sum(status == code)) != entry[key]:
-                    raise ValueError(f"load_dataset: shard {entry['file']}: {key} count differs from the manifest")
-            if parts and set(arrays) != set(parts[0]):
-                raise ValueError(
-                    f"load_dataset: shard {entry['file']} of split {name!r} holds other arrays "
-                    f"than the split's first shard ({sorted(set(arrays) ^ set(parts[0]))})"
-                )
-            keep = slice(None) if include_rejected else status == KEPT
-            parts.append({k: a[keep] for k, a in arrays.items()})
-        splits[name] = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]} if parts else {}
-    return Dataset(root, manifest, np.asarray(config.get("times", []), dtype=float), splits)
+            parts: list[dict[str, np.ndarray]] = []
+            for entry in record["shards"]:
+                file = root / entry["file"]
+                if not file.is_file():
+                    raise ValueError(f"load_dataset: shard {entry['file']} of split {name!r} is missing")
+                sha = _sha256(file)
+                if sha != entry["sha256"]:
+                    raise ValueError(
+                        f"load_dataset: shard {entry['file']} of split {name!r} is corrupted "
+                        f"(SHA-256 {sha}, manifest {entry['sha256']})"
+                    )
+                with np.load(file, allow_pickle=False) as data:
+                    arrays = {k: data[k] for k in data.files}
+                meta = json.loads(str(arrays.pop("meta")))
+                if meta.get("split") != name or meta.get("shard") != entry["shard"]:
+                    raise ValueError(f"load_dataset: shard {entry['file']} holds {meta.get('split')!r} shard {meta.get('shard')}")
+                if meta.get("format", FORMAT_1) != fmt or meta.get("config_sha256") != config_sha:
+                    raise ValueError(
+                        f"load_dataset: shard {entry['file']} of split {name!r} was written for "
+                        f"another dataset (format {meta.get('format')!r}, configuration hash "
+                        f"{meta.get('config_sha256')}; manifest: {fmt!r}, {config_sha})"
+                    )
+                if structure and not set(STRUCTURE_FIELDS) <= set(arrays):
+                    raise ValueError(
+                        f"load_dataset: shard {entry['file']} of split {name!r} lacks the "
+                        f"co-state structure arrays {list(STRUCTURE_FIELDS)}"
+                    )
+                status = np.array(arrays["status"])
+                if fmt == FORMAT:  # surplus is the manifest's: the first `kept` kept ones stay
+                    kept = np.flatnonzero(status == KEPT)
+                    if kept.size != entry["kept"] + entry["surplus"]:
+                        raise ValueError(f"load_dataset: shard {entry['file']}: kept count differs from the manifest")
+                    status[kept[entry["kept"]:]] = SURPLUS
+                    arrays["status"] = status
+                for key, code in (("kept", KEPT), ("failed", NOT_CONVERGED), ("collided", COLLISION), ("surplus", SURPLUS)):
+                    if int(np.sum(status == code)) != entry[key]:
+                        raise ValueError(f"load_dataset: shard {entry['file']}: {key} count differs from the manifest")
+                if parts and set(arrays) != set(parts[0]):
+                    raise ValueError(
+                        f"load_dataset: shard {entry['file']} of split {name!r} holds other arrays "
+                        f"than the split's first shard ({sorted(set(arrays) ^ set(parts[0]))})"
+                    )
+                keep = slice(None) if include_rejected else status == KEPT
+                parts.append({k: a[keep] for k, a in arrays.items()})
+            splits[name] = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]} if parts else {}
+    except (KeyError, TypeError, IndexError) as e:  # a hand-edited or foreign manifest
+        raise ValueError(f"load_dataset: {root / MANIFEST} has a malformed shard entry ({e!r})") from None
+    try:
+        times = np.asarray(config.get("times", []), dtype=float)
+    except (TypeError, ValueError):
+        times = None
+    if times is None or times.ndim != 1:
+        raise ValueError(f"load_dataset: {root / MANIFEST}: `config.times` is not a list of times")
+    return Dataset(root, manifest, times, splits)

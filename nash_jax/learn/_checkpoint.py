@@ -19,7 +19,7 @@ import jax
 import numpy as np
 
 from .._game import AbstractGame
-from .._io import atomic_write
+from .._io import atomic_write, game_metadata
 from ._models import AbstractPolicyModel, CostateNetwork, ValueNetwork, make_models, model_class, model_count, unstack_models
 
 FORMAT = "nash_jax.policy_models/1"
@@ -109,13 +109,17 @@ def load_models(
     **Arguments:**
     - `path`: the file.
     - `kind`: the expected model kind (`"value"`, `"costate"`), or `None` for any.
-    - `game`: the game the models are for (default: `nash_jax.intersection()` with the
-      checkpoint's number of players); its constants must match the checkpoint's.
+    - `game`: the game the models are for; it must be the game they were trained on
+      where the checkpoint's metadata records it (`metadata["game"]`, as
+      `nash_jax._io.game_metadata` writes it; `nash-jax train` does), and its constants
+      must match the checkpoint's. Default: the recorded game, else
+      `nash_jax.intersection()` with the checkpoint's number of players.
 
     **Returns:** `(models, header)`: the model or stack as saved, and the header dict.
 
     **Raises:** `FileNotFoundError`; `ValueError` for a file that is not a checkpoint, a
-    different kind, game or leaf shapes, or a truncated or corrupted payload.
+    different kind, game (recorded or implied by the constants) or leaf shapes, or a
+    truncated or corrupted payload.
     """
     path = Path(path)
     header, payload = read_header(path)
@@ -129,10 +133,25 @@ def load_models(
             f"the header's length {header.get('payload_bytes')} and SHA-256)"
         )
     config = header["config"]
+    trained_on = header.get("metadata", {}).get("game")
     if game is None:
-        from ..games._intersection import intersection
+        from ..games._intersection import intersection, intersection_from_params
 
-        game = intersection(len(config["player_states"]))
+        if isinstance(trained_on, dict) and trained_on.get("class") == "IntersectionGame":
+            game = intersection_from_params(trained_on["params"])
+        else:
+            game = intersection(len(config["player_states"]))
+    elif isinstance(trained_on, dict):
+        given = _plain(game_metadata(game))
+        differ = [
+            f"{k}: trained on {trained_on.get('params', {}).get(k)!r}, given {v!r}"
+            for k, v in given["params"].items()
+            if trained_on.get("params", {}).get(k) != v
+        ]
+        if trained_on.get("class") != given["class"]:
+            differ.insert(0, f"class: trained on {trained_on.get('class')!r}, given {given['class']!r}")
+        if differ:
+            raise ValueError(f"{path}: the models were trained on another game ({'; '.join(differ)})")
     count = header.get("count")
     keys = jax.random.split(jax.random.key(0), 1 if count is None else count)
     template = make_models(saved_kind, game, None, keys, width=config["width"], depth=config["depth"])

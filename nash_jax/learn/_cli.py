@@ -3,9 +3,11 @@
     nash-jax train --data DIR --model {value,costate} --n-train N --runs R --out DIR
     nash-jax evaluate --model DIR --data DIR [--out DIR]
 
-`train` writes `DIR/models.eqx` (the stacked best-validation models, `save_models`),
-`DIR/train.json` (options, data, per-run summary, timings) and `DIR/history.npz` (per-epoch
-curves). `evaluate` writes `evaluation.json` and `evaluation.png` (the paper's Fig. 4).
+`train` writes `DIR/models.eqx` (the stacked best-validation models, `save_models`, with
+the game they were trained on), `DIR/train.json` (options, data, per-run summary, timings)
+and `DIR/history.npz` (per-epoch curves); while it trains, `DIR/.train-progress.eqx` holds
+the state after the latest chunks, so a killed `train` rerun with the same arguments
+resumes where it was and ends with the same models. `evaluate` writes `evaluation.json` and `evaluation.png` (the paper's Fig. 4).
 """
 
 import argparse
@@ -17,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .._io import atomic_write as _atomic_write
+from .._io import atomic_write as _atomic_write, game_metadata
 from ..games._intersection import intersection_from_params
 
 MODEL_FILE = "models.eqx"
@@ -25,11 +27,16 @@ TRAIN_FILE = "train.json"
 HISTORY_FILE = "history.npz"
 EVALUATION_FILE = "evaluation.json"
 FIGURE_FILE = "evaluation.png"
+CHECKPOINT_SECONDS = 30.0
+"""Seconds of training between two saves of the training state (`PROGRESS_FILE`)."""
+PROGRESS_FILE = ".train-progress.eqx"
+"""The training state `train` saves after its chunks (`train_many`'s `checkpoint`): a
+killed `train` rerun with the same arguments resumes from it; removed once done."""
 
 
 def register(sub) -> None:
     """Add `train` and `evaluate` to the `nash-jax` parser's `sub` (subparsers)."""
-    from ..cli import _nonnegative_float, _positive_float, _positive_int
+    from ..cli import _nonnegative_float, _nonnegative_int, _positive_float, _positive_int
 
     t = sub.add_parser(
         "train",
@@ -45,7 +52,7 @@ def register(sub) -> None:
                    help="training trajectories per run (<= the train split's size)")  # fmt: skip
     t.add_argument("--runs", type=_positive_int, default=1, help="independent runs (default 1)")
     t.add_argument("--out", type=Path, required=True, help="output directory")
-    t.add_argument("--seed", type=int, default=0, help="seed of subsets and initial weights (default 0)")
+    t.add_argument("--seed", type=_nonnegative_int, default=0, help="seed of subsets and initial weights (default 0)")
     t.add_argument("--max-epochs", type=_positive_int, default=20000, help="epoch cap per run (default 20000)")
     t.add_argument("--patience", type=_positive_int, default=500,
                    help="accumulated rising-validation epochs that stop a run (default 500)")  # fmt: skip
@@ -79,6 +86,12 @@ def _usage(message: str):
     from ..cli import _UsageError
 
     return _UsageError(message)
+
+
+def writable_directory(path: Path, flag: str) -> Path:
+    from ..cli import writable_directory
+
+    return writable_directory(path, flag)
 
 
 def _write_json(path: Path, obj) -> None:
@@ -131,8 +144,6 @@ def _train(args: argparse.Namespace) -> int:
 
     from . import _checkpoint, _models, _samples, _train as train_mod
 
-    if args.out.exists() and not args.out.is_dir():
-        raise _usage(f"--out {str(args.out)!r} exists and is not a directory")
     try:
         options = train_mod.TrainOptions(
             learning_rate=args.learning_rate, max_epochs=args.max_epochs, patience=args.patience,
@@ -147,6 +158,7 @@ def _train(args: argparse.Namespace) -> int:
     n_total = ds["train"]["grid_index"].shape[0]
     if args.n_train > n_total:
         raise _usage(f"--n-train must be <= the train split's {n_total} trajectories, got {args.n_train}")
+    writable_directory(args.out, "--out")
     start = time.perf_counter()
     rng = np.random.default_rng(args.seed)
     subsets = [
@@ -181,13 +193,16 @@ def _train(args: argparse.Namespace) -> int:
         bar.update(max(0, epoch - bar.n))
 
     t0 = time.perf_counter()
+    progress_file = args.out / PROGRESS_FILE
     try:
-        trained, history = train_mod.train_many(models, train_sets, validation, options, progress=progress)
+        trained, history = train_mod.train_many(models, train_sets, validation, options, progress=progress,
+                                                checkpoint=progress_file, checkpoint_seconds=CHECKPOINT_SECONDS)  # fmt: skip
     finally:
         bar.close()
     wall = time.perf_counter() - t0
 
-    args.out.mkdir(parents=True, exist_ok=True)
+    for stale in (EVALUATION_FILE, FIGURE_FILE):  # of the models this run replaces
+        (args.out / stale).unlink(missing_ok=True)
     epochs = np.asarray(history.epochs)
     runs = [
         {
@@ -221,8 +236,10 @@ def _train(args: argparse.Namespace) -> int:
         "per_run": runs,
         "timing_s": {"preparation": prep, "training": wall, "first_chunk_incl_compile": first[0] if first else None},
     }
-    _checkpoint.save_models(args.out / MODEL_FILE, trained, metadata={k: summary[k] for k in
-                            ("command", "kind", "runs", "seed", "options", "data")})  # fmt: skip
+    _checkpoint.save_models(args.out / MODEL_FILE, trained, metadata={
+        **{k: summary[k] for k in ("command", "kind", "runs", "seed", "options", "data")},
+        "game": game_metadata(game),
+    })  # fmt: skip
     import io
 
     buffer = io.BytesIO()
@@ -230,6 +247,7 @@ def _train(args: argparse.Namespace) -> int:
              epochs=epochs)  # fmt: skip
     _atomic_write(args.out / HISTORY_FILE, buffer.getvalue())
     _write_json(args.out / TRAIN_FILE, summary)
+    progress_file.unlink(missing_ok=True)  # the run is complete: nothing to resume
 
     bv = np.asarray(history.best_validation)
     print(f"trained {args.runs} {args.model} run(s) in {wall:.1f} s ({int(epochs.sum())} epochs in all, "
@@ -253,17 +271,18 @@ def _evaluate(args: argparse.Namespace) -> int:
     try:
         models, header = _checkpoint.load_models(model_path, game=game)
     except ValueError as e:
-        raise _usage(str(e)) from None
+        raise _usage(f"{e}; --data {str(args.data)!r} is of the game above") from None
+    _check_train_summary(model_path, header)
     if args.split not in ds.splits or not ds[args.split]:
         raise _usage(f"--data {str(args.data)!r} has no split {args.split!r} (has {sorted(ds.splits)})")
     split = ds[args.split]
     out = args.model if args.model.is_dir() else args.model.parent
     out = args.out if args.out is not None else out
-    out.mkdir(parents=True, exist_ok=True)
     T = float(np.asarray(game.horizon))
     steps = T / args.dt
     if abs(steps - round(steps)) > 1e-6:
         raise _usage(f"--dt must divide T = {T:g} s, got {args.dt:g}")
+    writable_directory(out, "--out")
 
     x0 = np.asarray(split["x0"], dtype=float)
     t = time.perf_counter()
@@ -310,6 +329,25 @@ def _evaluate(args: argparse.Namespace) -> int:
     print(f"closed loop: {first:.2f} s first call (incl. compile), {again:.3f} s after compile")
     print(f"wrote {out / EVALUATION_FILE}, {out / FIGURE_FILE}")
     return 0
+
+
+def _check_train_summary(model_path: Path, header: dict) -> None:
+    """Refuse a checkpoint whose `train.json` beside it describes other models (another
+    kind or run count: the checkpoint was replaced by hand, or the summary was)."""
+    summary_path = model_path.parent / TRAIN_FILE
+    if not summary_path.is_file():
+        return
+    try:
+        summary = json.loads(summary_path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise _usage(f"{summary_path}: not a JSON training summary ({e})") from None
+    for key, saved in (("kind", header.get("kind")), ("runs", header.get("count"))):
+        if isinstance(summary, dict) and key in summary and summary[key] != saved:
+            raise _usage(
+                f"--model {str(model_path)!r} holds {header.get('count')} {header.get('kind')!r} "
+                f"models, but {summary_path} describes {summary.get('runs')} "
+                f"{summary.get('kind')!r} ones: the two are not from one training"
+            )
 
 
 def _figure(path, truth_states, truth_collided, states, collided, game, kind, pct, max_panels) -> None:

@@ -21,7 +21,13 @@ more than it saves in a single call (docs/LEARNING.md). The results are the same
 """
 
 import dataclasses
+import hashlib
+import io
+import json
+import os
+import time
 from collections.abc import Callable
+from pathlib import Path
 
 import equinox as eqx
 import jax
@@ -30,6 +36,7 @@ import numpy as np
 import optax
 from jaxtyping import Array, Bool, Float, Int
 
+from .._io import atomic_write
 from ._models import AbstractPolicyModel, model_count, stack_models, trainable_filter, unstack_models
 from ._normalisation import DTYPE
 from ._samples import TrainingSet, stack_sets
@@ -230,6 +237,8 @@ def train_many(
     options: TrainOptions = TrainOptions(),
     *,
     progress: ProgressFn | None = None,
+    checkpoint: str | os.PathLike | None = None,
+    checkpoint_seconds: float = 30.0,
 ) -> tuple[AbstractPolicyModel, TrainHistory]:
     """Train `R` runs together under `vmap` (module docstring).
 
@@ -241,33 +250,49 @@ def train_many(
     - `options`: `TrainOptions`.
     - `progress`: optional `progress(epoch, train_loss (R,), validation (R,), rises (R,),
       done (R,))`, called after every chunk with each run's latest figures.
+    - `checkpoint`: optional file for the training state: written (atomically) after a
+      chunk once `checkpoint_seconds` have passed since the last write, and after the
+      last chunk. Where it exists at the start and was written by a training of the same
+      models, sets and options (a fingerprint of all of them), training resumes from it,
+      and the result is the uninterrupted one's (each chunk is a function of the state
+      before it); a file of another training is refused.
 
     **Returns:** `(models, history)`: the stacked best-validation models and a
     `TrainHistory` with a leading run axis.
+
+    **Raises:** `ValueError` for inconsistent inputs, or a `checkpoint` of another
+    training or not a training checkpoint.
     """
     _check(models, train_sets, validation_set)
     state, frozen = _init_many(models, validation_set, options)
     R = int(state.done.shape[0])
     batch = np.arange(R)  # the runs the compiled chunks train (all, or the ones still going)
-    working = (state, frozen, train_sets)
-    while True:
+    if checkpoint is not None:
+        checkpoint = Path(checkpoint)
+        fingerprint = _fingerprint(models, train_sets, validation_set, options)
+        if checkpoint.exists():
+            state, batch = _load_progress(checkpoint, fingerprint, state)
+        saved = time.monotonic()
+    working = (state, frozen, train_sets) if batch.size == R else _take_rows((state, frozen, train_sets), batch)
+    while not np.asarray(state.done).all():
         sub = _chunk_many(*working, validation_set, options)
         state = sub if batch.size == R else _put_rows(state, sub, batch)
         done = np.asarray(state.done)
+        size = _batch_size(int(np.count_nonzero(~done)), R) if options.shrink_batch else R
+        if not done.all() and size < batch.size:  # train only the runs still going (padded with stopped ones)
+            batch = np.concatenate([np.flatnonzero(~done), np.flatnonzero(done)])[:size]
+            working = _take_rows((state, frozen, train_sets), batch)
+        else:
+            working = (sub, *working[1:])
+        if checkpoint is not None and (done.all() or time.monotonic() - saved >= checkpoint_seconds):
+            _save_progress(checkpoint, fingerprint, state, batch)
+            saved = time.monotonic()
         if progress is not None:
             epochs = np.asarray(state.epoch)
             last = np.maximum(epochs - 1, 0)
             rows = np.arange(epochs.shape[0])
             progress(int(epochs.max()), np.asarray(state.train_loss)[rows, last],
                      np.asarray(state.validation)[rows, last], np.asarray(state.rises), done)  # fmt: skip
-        if done.all():
-            break
-        size = _batch_size(int(np.count_nonzero(~done)), R) if options.shrink_batch else R
-        if size < batch.size:  # train only the runs still going (padded with stopped ones)
-            batch = np.concatenate([np.flatnonzero(~done), np.flatnonzero(done)])[:size]
-            working = _take_rows((state, frozen, train_sets), batch)
-        else:
-            working = (sub, *working[1:])
     trained = eqx.combine(state.best, frozen)
     history = TrainHistory(
         epochs=state.epoch,
@@ -279,6 +304,45 @@ def train_many(
         validation=state.validation,
     )
     return trained, history
+
+
+PROGRESS_FORMAT = "nash_jax.training_progress/1"
+
+
+def _fingerprint(models, train_sets, validation_set, options) -> str:
+    """SHA-256 of everything a training's result depends on."""
+    digest = hashlib.sha256(repr(options).encode())
+    for tree in (models, train_sets, validation_set):
+        buffer = io.BytesIO()
+        eqx.tree_serialise_leaves(buffer, eqx.filter(tree, eqx.is_array))
+        digest.update(buffer.getvalue())
+    return digest.hexdigest()
+
+
+def _save_progress(path: Path, fingerprint: str, state, batch: np.ndarray) -> None:
+    buffer = io.BytesIO()
+    eqx.tree_serialise_leaves(buffer, state)
+    header = {"format": PROGRESS_FORMAT, "fingerprint": fingerprint, "batch": batch.tolist()}
+    atomic_write(path, json.dumps(header).encode() + b"\n" + buffer.getvalue())
+
+
+def _load_progress(path: Path, fingerprint: str, template):
+    line, _, payload = path.read_bytes().partition(b"\n")
+    try:
+        header = json.loads(line.decode())
+        state = eqx.tree_deserialise_leaves(io.BytesIO(payload), template)
+        batch = np.asarray(header["batch"], dtype=np.int64)
+        ok = header.get("format") == PROGRESS_FORMAT
+    except Exception:  # noqa: BLE001 - any unreadable file is refused below
+        ok = False
+    if not ok:
+        raise ValueError(f"train_many: `checkpoint` {path} is not a readable training checkpoint; remove it")
+    if header.get("fingerprint") != fingerprint:
+        raise ValueError(
+            f"train_many: `checkpoint` {path} holds the progress of another training (other models, "
+            "data or options); remove it or give another path"
+        )
+    return state, batch
 
 
 def train(
