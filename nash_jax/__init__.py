@@ -4,7 +4,7 @@ Float64: the BVP entry points (`intersection`, `solve`) switch JAX to float64
 (`jax_enable_x64`) when called; arrays made before that keep their dtype.
 
 XLA:CPU: jaxlib 0.10's YNNPACK reduction fusion runs the small reductions of the
-autodiff-derived vector fields about 8x slower (jax-ml/jax#37465, and a wrong-result bug
+autodiff-derived vector fields several times slower (jax-ml/jax#37465, and a wrong-result bug
 in that path, jax-ml/jax#39103). Importing nash_jax before JAX starts its CPU backend adds
 `--xla_cpu_experimental_ynn_fusion_type=` to `XLA_FLAGS` to turn that fusion off; set
 `NASH_JAX_KEEP_XLA_FLAGS=1` to leave `XLA_FLAGS` alone.

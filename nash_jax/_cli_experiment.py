@@ -21,8 +21,8 @@ QUICK = {
     "config": {"sizes": (20, 40, 60), "runs": 5, "max_epochs": 3000},
 }
 """`reproduce --quick`: split sizes, shard size (small, so the test split's top-up round
-for states whose equilibrium collides is small too) and experiment settings (small enough
-for about ten minutes on the 2-core CPU; docs/RESULTS.md)."""
+for states whose equilibrium collides is small too) and experiment settings (small:
+a quick first run of the whole pipeline, the README's first command; docs/RESULTS.md)."""
 
 
 def _int_list(text: str) -> tuple[int, ...]:
@@ -62,7 +62,7 @@ def register(sub) -> None:
         "reproduce",
         help="the whole pipeline: data, three methods, evaluation, figures, report",
         description="Build the dataset, run the experiment and write its report under "
-        "--out. --quick uses small splits and sizes (about ten minutes on a 2-core CPU).",
+        "--out. --quick uses small splits and sizes.",
     )
     r.add_argument("--quick", action="store_true", help="small sizes (the README's first command)")
     r.add_argument("--out", type=Path, default=None, help="output directory (default runs/reproduce[-quick])")

@@ -45,9 +45,8 @@ SPEED = 18.0
 D2 = 17.5
 """`d_2` on the `(d_1, t)` slice (m)."""
 DEFAULT_GRID = 15
-"""Points per slice axis: `2 * 15^2 = 450` solves (at the 7.6 states/s the paper's splits
-were solved with on the idle 2-core CPU, docs/DATASETS.md, about a minute plus the
-compilation; measured under a load average of 6: 398 s, docs/CLI.md)."""
+"""Points per slice axis: `2 * 15^2 = 450` solves (their wall time is measured in
+docs/CLI.md, 'The paper's Fig. 2 from a dataset')."""
 PANELS = ("a", "b", "c", "d", "e", "f")
 
 

@@ -19,9 +19,10 @@ class RK4(diffrax.AbstractSolver):
 
     Multiple shooting differentiates every segment's flow in forward mode, so cost scales
     with the number of stages: four stages of fourth order is the sweet spot (SPEC.md:
-    Tsit5 and Dopri5 cost 4-5x more per step). The stages are unrolled rather than looped
-    as in diffrax's `AbstractERK` (1.6x faster here under `jax.jacfwd`). No embedded error
-    estimate: use fixed steps (`integrate_fixed`, or `diffrax.ConstantStepSize`).
+    Tsit5 and Dopri5, with more stages, cost more per step). The stages are unrolled rather
+    than looped as in diffrax's `AbstractERK`, which is cheaper under `jax.jacfwd`
+    (docs/SOLVER.md, 'Multiple shooting'). No embedded error estimate: use fixed steps
+    (`integrate_fixed`, or `diffrax.ConstantStepSize`).
     """
 
     term_structure: ClassVar = diffrax.AbstractTerm
@@ -199,8 +200,8 @@ class _VariationalField(eqx.Module):
     exact Jacobian of the RK4 flow of `F` (explicit Runge--Kutta methods commute with
     linearisation), with the field's Jacobian taken once per stage by forward mode and
     applied to `J` as a small product. Against `jax.jacfwd` through the whole flow (dense
-    tangents) it is 2x faster or 3.5x slower depending on how XLA fuses the field
-    (`benchmarks/newton_round.py`, docs/SOLVER.md).
+    tangents) it is faster or slower depending on how XLA fuses the field (measured by
+    `benchmarks/newton_round.py`; docs/SOLVER.md, 'Multiple shooting').
 
     `sparsity` (`nash_jax.jacobian_sparsity`: per row of `dF/dw`, its nonzero columns),
     if given: one tangent per colour of `_column_colouring` instead of one per column

@@ -44,7 +44,7 @@ def _own_hamiltonian_derivatives(game, x, costates, u):
     derivatives (its diagonal). For the `"quadratic"` law, whose Hamiltonians do not
     couple `u_i` to `u_{-i}`, one more JVP along all controls at once gives the second
     derivatives exactly; otherwise the diagonal of the full second-derivative Jacobian.
-    (1.8x cheaper than a grad and a JVP per player under the shooting Jacobian.)
+    (Cheaper than a grad and a JVP per player under the shooting Jacobian.)
     """
 
     def first(v):
@@ -97,7 +97,7 @@ def costate_dynamics(
     **Returns:** `(P, n)`.
     """
     # One reverse pass per player (vmapped): under the shooting's outer forward-mode
-    # Jacobian this is 3x cheaper than a forward-mode jacobian over the state entries.
+    # Jacobian this is cheaper than a forward-mode jacobian over the state entries.
     def grad_h(i):
         return jax.grad(lambda y: hamiltonians(game, y, costates, u)[i])(x)
 
@@ -130,7 +130,7 @@ def pmp_vector_field(
 @eqx.filter_jit
 def _field_dependencies(game: AbstractGame, key, samples: int):
     """Where the BVP vector field's Jacobian is nonzero at any of `samples` random points
-    (one compiled program: eagerly, the nested autodiff took ~10 s of dispatch here)."""
+    (one compiled program: run eagerly, the nested autodiff spends long in dispatch)."""
     n, P = game.state_dim, game.n_players
     kx, kl = jax.random.split(key)
     box = game.initial_state_box()

@@ -43,13 +43,13 @@ class MultipleShooting(eqx.Module):
     `jacobian` says how the segment Jacobians are taken; both give the RK4 flow's own
     Jacobian, to roundoff. `"forward"`: `jax.jacfwd` through the flow. `"variational"`:
     RK4 on the variational equation (`segment_flow_and_jacobian`). Which is faster depends
-    on how XLA fuses the field: on the 2-core CPU, for the intersection game's 8 active
-    components the variational one took 0.27 s against 0.54 s (512 lanes x 30 segments),
-    for its 12 full components 0.56 s against 0.16 s (128 lanes;
-    `benchmarks/newton_round.py`); `solve` uses it for the Newton iterations on the
-    active system. `sparsity` (`nash_jax.jacobian_sparsity` of the `active` components)
-    lets the variational one take the field's Jacobian with one tangent per group of
-    columns that share no row; `None`: one per column.
+    on how XLA fuses the field: for the intersection game the variational one is faster
+    on the active system and slower on the full one (measured by
+    `benchmarks/newton_round.py`; docs/SOLVER.md, 'Multiple shooting'); `solve` uses it
+    for the Newton iterations on the active system. `sparsity`
+    (`nash_jax.jacobian_sparsity` of the `active` components) lets the variational one
+    take the field's Jacobian with one tangent per group of columns that share no row;
+    `None`: one per column.
     """
 
     game: AbstractGame

@@ -33,8 +33,9 @@ class SolverOptions(eqx.Module):
       plain Newton steps (Newton converges quadratically from there), and only the refined
       solution's residual counts; on the returned system itself those steps polish the
       search's roots. The default 6 (RK4 at 1/60 s on the default 30 segments of a 3 s
-      horizon) found no state's lowest-sum equilibrium worse than the search at 10 on
-      1434 states; 5 found 3 of them worse by 11-64 % (docs/SOLVER.md).
+      horizon) found every state's lowest-sum equilibrium as well as the search at 10
+      did, where 5 found worse ones for some states (docs/SOLVER.md, 'Search on a
+      coarser grid, then refine').
     - `refine_iterations`: plain Newton steps of that refinement.
     - `max_iterations`: Newton iterations per guess before it counts as failed.
     - `round_iterations`: Newton iterations per compiled round (see `solve`).

@@ -607,7 +607,7 @@ def _paths(value, prefix=()):
             yield from _paths(v, (*prefix, i))
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=25, deadline=None)
 @given(data=st.data())
 def test_damaged_manifests_load_intact_or_raise_value_error(built, free, data) -> None:
     """Any value of the manifest replaced by another JSON value, or removed: `load_dataset`

@@ -451,8 +451,8 @@ def split_structure(split: dict, game: AbstractGame) -> CostateStructure:
     """The `CostateStructure` of a loaded split's trajectories, with its reconstruction
     errors: from the stored `structure_y` where the shards hold it (datasets of format
     `nash_jax.dataset/2`; the errors are recomputed from it, which is cheap), else
-    `fit_costate_structure` on the split's `ts`, `costates`, `controls` (about 10 ms per
-    trajectory on the 2-core CPU).
+    `fit_costate_structure` on the split's `ts`, `costates`, `controls` (one fit per
+    trajectory; docs/DATASETS.md, 'Storage format').
 
     **Arguments:**
     - `split`: a split of `load_dataset` (`ds["train"]`).
@@ -471,7 +471,7 @@ def split_structure(split: dict, game: AbstractGame) -> CostateStructure:
 def trajectory_structure(split: dict, game: AbstractGame) -> np.ndarray:
     """The fitted structure `y (N, P, 4)` of a loaded split's trajectories: the stored
     `structure_y` where the shards hold it, else `fit_costate_structure` on the split's
-    `ts`, `costates` (about 10 ms per trajectory on the 2-core CPU).
+    `ts`, `costates` (one fit per trajectory; docs/DATASETS.md, 'Storage format').
 
     **Arguments:**
     - `split`: a split of `load_dataset` (`ds["train"]`).

@@ -87,17 +87,17 @@ class IntersectionGame(AbstractGame):
         if self.n_players == 2:
             # SPEC.md's seven constant-acceleration guesses, in two tiers. "Player 1 goes
             # first" and "player 2 goes first" found the lowest-cost equilibrium of all
-            # seven on 127 of 128 Latin-hypercube states of X0
-            # (benchmarks/guess_calibration.py, docs/SOLVER.md); the other
+            # seven on nearly every Latin-hypercube state of X0 (measured by
+            # benchmarks/guess_calibration.py; docs/SOLVER.md); the other
             # five (both cruise, hard pass, both speed up or slow down) run only for the
             # states where neither of those converged.
             first = jnp.asarray([(5, -5), (-5, 5)], dtype=dtype)
             rest = jnp.asarray([(0, 0), (10, -5), (-5, 10), (5, 5), (-5, -5)], dtype=dtype)
             return first, rest
         # Everyone cruises, or one player brakes while the others speed up; then one
-        # player goes first while the others brake, for each player. (Measured on the two
-        # three-player states of tests/test_three_players.py: the second family converged
-        # on neither, the first on both.)
+        # player goes first while the others brake, for each player. (On the three-player
+        # states of tests/test_three_players.py the second family converged on none of
+        # them, the first on all.)
         P = self.n_players
         first = jnp.stack(
             [jnp.zeros(P)] + [jnp.full(P, 5.0).at[i].set(-5.0) for i in range(P)]

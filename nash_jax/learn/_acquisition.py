@@ -16,10 +16,9 @@ For a candidate game start `(x0, t0)` and a model predicting the co-state struct
    step midpoints by cubic Hermite interpolation of the forward solution), each step's
    RK4 update is built in parallel as the affine map it is, and only the `steps` small
    products `lambda_k = lambda_{k+1} Phi_k + c_k` remain sequential. (Integrating the state
-   and co-states backward together instead, with the control law at every stage, took
-   2.2x as long for one model; its scores differ by 2e-8 relative in the median, at most
-   5 % near the collision zone, with the same 10 top states and best start times on every
-   pool compared: docs/RESULTS.md.)
+   and co-states backward together instead, with the control law at every stage, is
+   slower; its scores agree closely (least closely near the collision zone), with the same
+   top states and best start times on every pool compared: docs/RESULTS.md.)
 4. the score `a = ||lambda_hat - lambda_tilde||_2` over the own entries of every player,
    as an L2 norm in time: `sqrt(sum_k dt ||lambda_hat(t_k) - lambda_tilde(t_k)||^2)` on the
    `steps + 1` grid points.
@@ -44,11 +43,10 @@ from .._pmp import costate_dynamics, equilibrium_controls
 from ._structured_costate import structured_costate
 
 DEFAULT_STEPS = 50
-"""RK4 steps on `[t0, T]` of the forward roll-out and the backward co-state integration
-(0.06 s on the full horizon). Measured on 50 states x 31 start times scored by a trained
-co-state network (docs/RESULTS.md): against 300 steps, Spearman rank correlation 0.993 and 9
-of the 10 top-ranked states the same (100 steps: 0.999, 10 of 10), at about half the time
-of 100 steps."""
+"""RK4 steps on `[t0, T]` of the forward roll-out and the backward co-state integration.
+Against 300 steps, the candidates scored by a trained co-state network rank nearly the same
+(100 steps: closer still, at more cost); measured by
+`benchmarks/acquisition_speed.py` (docs/RESULTS.md, 'How the methods are run')."""
 
 
 def _own_indices(game: AbstractGame) -> tuple[np.ndarray, np.ndarray]:

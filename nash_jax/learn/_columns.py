@@ -2,7 +2,7 @@
 
 `jax.vmap(net)(z)` of an `eqx.nn.MLP` over `S` inputs makes every layer a `(S, in) x (in,
 out)` product with the samples on the major axis; with layers 16 wide, XLA:CPU does those
-and the `tanh` between them up to about twice as slowly as the same products laid out
+and the `tanh` between them markedly more slowly than the same products laid out
 `(out, in) x (in, S)`, where the samples run along the minor axis (docs/LEARNING.md,
 "Every sample at once"). `mlp_columns` computes the same outputs in that layout; the models'
 training losses and validation errors use it, and their per-point methods keep the MLP's

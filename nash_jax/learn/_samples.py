@@ -85,7 +85,7 @@ def training_set(
     - `times`: the grid `(S,)` (`ds.times`).
     - `indices`: the trajectories to take (default all), any order, no repeats needed.
     - `structure`: the per-trajectory structure `(N, P, 4)` of the whole split
-      (`nash_jax.data.trajectory_structure(split, game)`, cache it: ~10 ms per
+      (`nash_jax.data.trajectory_structure(split, game)`, cache it: one fit per
       trajectory); computed when `None`.
     - `capacity`: pad to this many rows (default: no padding).
     - `trajectories`: also store the BVP `lambda_i[v_i]` trajectories (validation sets).
