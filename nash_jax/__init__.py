@@ -17,6 +17,11 @@ batches over them (training stays on one device). Set
 the user already set (`jax_num_cpu_devices`, or `--xla_force_host_platform_device_count`
 in `XLA_FLAGS`) is left alone. Results depend on the count only through roundoff
 (docs/SOLVER.md).
+
+Compilation cache: importing nash_jax leaves JAX's persistent compilation cache as it is;
+`nash_jax.enable_compilation_cache()` turns it on (the `nash-jax` command line does, in
+`~/.cache/nash_jax/jax` unless `NASH_JAX_COMPILATION_CACHE` names another directory or
+`off`).
 """
 
 from ._cpu_backend import disable_ynn_fusion as _disable_ynn_fusion
@@ -25,6 +30,7 @@ from ._cpu_backend import split_cpu_into_devices as _split_cpu_into_devices
 _disable_ynn_fusion()
 _split_cpu_into_devices()
 
+from ._compilation_cache import enable_compilation_cache as enable_compilation_cache
 from ._equilibria import Equilibria as Equilibria, GuessStatus as GuessStatus
 from ._game import AbstractGame as AbstractGame
 from ._guesses import constant_control_guess as constant_control_guess

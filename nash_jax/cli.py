@@ -582,6 +582,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         args.argv = argv
     except SystemExit as e:  # argparse has printed usage and the error (or --help)
         return int(e.code) if isinstance(e.code, int) else EXIT_USAGE
+    from ._compilation_cache import enable_compilation_cache
+
+    enable_compilation_cache()  # before anything compiles (docs/CLI.md, "Compilation cache")
     try:
         if args.command == "solve":
             return _solve(args)

@@ -7,6 +7,10 @@ switch it on lazily inside `nash_jax.intersection` / `nash_jax.solve`, which wou
 arrays made earlier in float32).
 """
 
+import os
+
+os.environ["NASH_JAX_COMPILATION_CACHE"] = "off"  # `cli.main` in tests: no cache in the user's home
+
 import nash_jax  # first: sets XLA flags before the backend starts
 
 import jax

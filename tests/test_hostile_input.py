@@ -232,3 +232,15 @@ def test_damaged_checkpoints_load_intact_or_raise_value_error(checkpoint, tmp_pa
         return
     for a, b in zip(jax.tree.leaves(loaded), jax.tree.leaves(models)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_a_checkpoint_whose_header_parses_but_lost_a_key_is_refused(checkpoint, tmp_path) -> None:
+    """The header is JSON without a hash: a damaged key leaves it readable (hypothesis
+    found `player_states` garbled into a KeyError)."""
+    from nash_jax.learn import load_models
+
+    path, _ = checkpoint
+    damaged = tmp_path / "header.eqx"
+    damaged.write_bytes(path.read_bytes().replace(b'"player_states"', b'"plbyer_states"', 1))
+    with pytest.raises(ValueError, match="header is damaged"):
+        load_models(damaged)

@@ -132,6 +132,21 @@ def load_models(
             f"{path}: the checkpoint is corrupted or truncated (payload of {len(payload)} bytes does not match "
             f"the header's length {header.get('payload_bytes')} and SHA-256)"
         )
+    try:
+        template = _template(path, header, game)
+    except (KeyError, TypeError, AttributeError, IndexError) as e:  # the header is not hashed
+        raise ValueError(f"{path}: the checkpoint's header is damaged ({e!r})") from None
+    try:
+        models = eqx.tree_deserialise_leaves(io.BytesIO(payload), template)
+    except Exception as e:  # a payload whose hash matched but does not parse: a writer bug
+        raise ValueError(f"{path}: the checkpoint's payload does not parse ({e})") from None
+    return models, header
+
+
+def _template(path: Path, header: dict, game: AbstractGame | None) -> AbstractPolicyModel:
+    """A model (stack) of the checkpoint's kind, shapes and game to deserialise into;
+    `ValueError` where the game or the architecture differs from the header's."""
+    saved_kind = header["kind"]
     config = header["config"]
     trained_on = header.get("metadata", {}).get("game")
     if game is None:
@@ -166,8 +181,4 @@ def load_models(
             f"{path}: the checkpoint's array shapes do not match a {saved_kind!r} model stack of "
             f"{count} with width {config['width']} and depth {config['depth']}"
         )
-    try:
-        models = eqx.tree_deserialise_leaves(io.BytesIO(payload), template)
-    except Exception as e:  # a payload whose hash matched but does not parse: a writer bug
-        raise ValueError(f"{path}: the checkpoint's payload does not parse ({e})") from None
-    return models, header
+    return template
