@@ -522,6 +522,7 @@ def solve(
     t0: Float[ArrayLike, ""] | Float[ArrayLike, " N"] = 0.0,
     *,
     guesses: Float[ArrayLike, "G P"] | None = None,
+    warm_start=None,
     options: SolverOptions = SolverOptions(),
     batch_size: int | None = 512,
     progress: Callable[[int, int], None] | None = None,
@@ -548,8 +549,22 @@ def solve(
     - `guesses`: constant controls `(G, P)` to start Newton from, or a sequence of such
       tiers: a later tier runs only for the states with fewer than
       `options.min_converged` converged starts. Default `game.guess_controls()`. The
-      `guess_*` outputs index the tiers' rows in order, then the warm starts; starts never
-      run have `guess_iterations == 0` and `GuessStatus.NOT_RUN`.
+      `guess_*` outputs index the tiers' rows in order, then `warm_start`'s column (if
+      given), then the neighbours' warm starts; starts never run have
+      `guess_iterations == 0` and `GuessStatus.NOT_RUN`.
+    - `warm_start`: optional trajectories to start from, one per state: anything with
+      `ts (N, K)`, `states (N, K, n)` and `costates (N, K, P, n)` (an `Equilibria`, a
+      `DifferentiableEquilibrium`, an earlier solve's result at another `t0` or other
+      parameters, a model's rollout). The shooting unknowns are read off it at this
+      solve's segment starts (linear interpolation in time; clamped outside `ts`), and
+      Newton runs from them first, on the game itself and the returned grid (no
+      continuation); the guess tiers then run only for the states with fewer than
+      `options.min_converged` converged starts, i.e. by default where the warm start
+      failed or was not given (a row with a non-finite entry gives none). It is the
+      `guess_*` column `G` (after the guesses' rows), and `Equilibria.guess == G` where it
+      won. A warm start that converges is not compared with the cold starts: it is the
+      equilibrium followed from the warm start's (the one a receding-horizon loop or a
+      parameter sweep wants), not necessarily the state's lowest-cost one.
     - `options`: `SolverOptions` (segments, RK4 steps, iterations, step limit, tolerance).
     - `batch_size`: lanes (state x guess pairs) per compiled Newton round; `None` for all
       lanes at once. Lanes are continuously batched: every `round_iterations` iterations,
@@ -566,7 +581,8 @@ def solve(
     **Returns:** an `Equilibria` with a leading axis of `N` (also for one state).
 
     **Raises:** `ValueError` for a wrong shape, a non-finite entry, `t0` outside `[0, T)`,
-    or a `game.continuation()` whose games differ from `game` in structure; `TypeError`
+    a `warm_start` without one trajectory per state, or a `game.continuation()` whose
+    games differ from `game` in structure; `TypeError`
     under `jax.grad` / `jax.jit` / `jax.vmap` (the search runs on the host: see
     `differentiable_equilibria` for derivatives).
     """
@@ -581,7 +597,9 @@ def solve(
     guesses = np.concatenate(tiers)
     N, G = x0.shape[0], guesses.shape[0]
     k = options.neighbours
-    S = G + k * options.neighbour_passes  # starts per state: cold guesses, then warm ones
+    warm = warm_start is not None
+    NB = G + warm  # the first neighbour column; column G is the warm start, if any
+    S = NB + k * options.neighbour_passes  # starts per state: guesses, warm start, neighbours
     # slots: enough for the first tier; later (smaller) stages queue through them
     slots = _bucket(N * tiers[0].shape[0], batch_size)
     mesh = device_mesh()
@@ -628,6 +646,12 @@ def solve(
             its[again] += out[3]
         starts.record(lanes, y, v, r, its, status, ok)
 
+    # 0. the warm starts, on the game itself
+    if warm:
+        y_warm, given = _warm_unknowns(game, options, active, x0, t0, warm_start)
+        rows = np.flatnonzero(given)
+        if rows.size:
+            run(game, rows * S + G, _take(y_warm, rows), warm=True)
     # 1. cold starts on the easiest game, 2. every converged one carried through the
     # harder games (the continuation); a later tier runs for every state with fewer than
     # `min_converged` starts converged on the game itself (also where the continuation
@@ -636,7 +660,7 @@ def solve(
     for tier in tiers:
         cols = np.arange(first, first + tier.shape[0])
         first += tier.shape[0]
-        todo = np.flatnonzero(starts.ok[:, :G].sum(axis=1) < options.min_converged)
+        todo = np.flatnonzero(starts.ok[:, :NB].sum(axis=1) < options.min_converged)
         if todo.size == 0:
             break
         lanes = (todo[:, None] * S + cols[None, :]).reshape(-1)
@@ -664,7 +688,7 @@ def solve(
             i, j = np.nonzero(use)
             if i.size == 0:
                 break
-            cols = G + p * k + j
+            cols = NB + p * k + j
             lanes = i * S + cols
             starts.source[i, cols] = src[i, j]
             run(game, lanes, _take(starts.y, src[i, j] * S + best[src[i, j]]), warm=True)
@@ -771,6 +795,44 @@ def search_diagnostics(guess_converged, guess_values, converged):
         gaps = (np.diff(totals, axis=1) > DISTINCT_RTOL * scale) & finite[:, 1:]
     distinct = np.where(finite[:, 0] & converged, 1 + gaps.sum(axis=1), 0)
     return distinct, converged & (ok.sum(axis=1) >= 2)
+
+
+def _warm_unknowns(game, options: SolverOptions, active, x0, t0, warm):
+    """The (active) shooting unknowns of `warm`'s trajectories at each state's segment
+    starts, and which states have them (every entry finite)."""
+    try:
+        ts, states, costates = (np.asarray(getattr(warm, f), dtype=float) for f in ("ts", "states", "costates"))
+    except (AttributeError, TypeError, ValueError):
+        raise ValueError(
+            "solve: `warm_start` must have real arrays `ts`, `states` and `costates` (e.g. an Equilibria)"
+        ) from None
+    N, n, P = x0.shape[0], game.state_dim, game.n_players
+    K = ts.shape[-1] if ts.ndim == 2 else 0
+    if ts.shape != (N, K) or K < 2 or states.shape != (N, K, n) or costates.shape != (N, K, P, n):
+        raise ValueError(
+            f"solve: `warm_start` must hold one trajectory per state: ts (N, K), states (N, K, n), "
+            f"costates (N, K, P, n) with N = {N}, n = {n}, P = {P}, K >= 2; got {ts.shape}, "
+            f"{states.shape}, {costates.shape}"
+        )
+    M = options.num_segments
+    h = (float(game.horizon) - t0) / M
+    tj = t0[:, None] + h[:, None] * np.arange(M)  # (N, M) segment starts
+    z = np.concatenate([states, costates.reshape(N, K, P * n)], axis=-1)
+    # linear interpolation in each state's own (increasing) times, clamped at the ends
+    i = np.clip(np.sum(ts[:, None, :] <= tj[:, :, None], axis=-1) - 1, 0, K - 2)
+    t_lo, t_hi = np.take_along_axis(ts, i, 1), np.take_along_axis(ts, i + 1, 1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        w = np.clip((tj - t_lo) / (t_hi - t_lo), 0.0, 1.0)[..., None]
+    z_lo = np.take_along_axis(z, i[..., None], 1)
+    z_hi = np.take_along_axis(z, (i + 1)[..., None], 1)
+    zj = (1.0 - w) * z_lo + w * z_hi  # (N, M, n + P n)
+    given = np.all(np.isfinite(ts), axis=1) & np.all(np.isfinite(z), axis=(1, 2))
+    zj = np.where(given[:, None, None], zj, 0.0)
+    shooting = options.shooting(game, active)
+    y = ShootingUnknowns(
+        zj[:, 0, n:][:, shooting._costate_index()], np.asarray(shooting.reduce(zj[:, 1:]))
+    )
+    return y, given
 
 
 def _continuation_levels(game: AbstractGame, options: SolverOptions) -> tuple[AbstractGame, ...]:
