@@ -555,7 +555,7 @@ def solve(
     - `warm_start`: optional trajectories to start from, one per state: anything with
       `ts (N, K)`, `states (N, K, n)` and `costates (N, K, P, n)` (an `Equilibria`, a
       `DifferentiableEquilibrium`, an earlier solve's result at another `t0` or other
-      parameters, a model's rollout). The shooting unknowns are read off it at this
+      parameters). The shooting unknowns are read off it at this
       solve's segment starts (linear interpolation in time; clamped outside `ts`), and
       Newton runs from them first, on the game itself and the returned grid (no
       continuation); the guess tiers then run only for the states with fewer than
