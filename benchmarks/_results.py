@@ -2,6 +2,7 @@
 which puts this folder on `sys.path`): the machine, the code measured, and the JSON file,
 written atomically (`nash_jax._io.atomic_write`)."""
 
+import datetime
 import hashlib
 import json
 import os
@@ -65,6 +66,16 @@ def source() -> dict[str, Any]:
     except (OSError, subprocess.CalledProcessError):
         pass
     return out
+
+
+def provenance(script: str) -> dict[str, Any]:
+    """Taken when a run starts: its command line (`python benchmarks/<script> ARGS`), its
+    start time (UTC) and the code measured (`source()`)."""
+    return {
+        "command": " ".join(["python", f"benchmarks/{script}", *sys.argv[1:]]),
+        "started_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(),
+        "source": source(),
+    }
 
 
 def write_json(path: Path, obj: Any, *, allow_nan: bool = True) -> None:

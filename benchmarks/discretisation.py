@@ -16,8 +16,6 @@ lowest sum found is a different equilibrium than on the reference grid (a change
 """
 
 import argparse
-import datetime
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -89,8 +87,7 @@ def main() -> None:
     args.steps = sorted(set(args.steps))
     variants = [v for v in _variants.CATALOGUE
                 if not v.own_speed and (not args.only or v.name in args.only)]  # fmt: skip
-    source = _results.source()
-    started = datetime.datetime.now(datetime.timezone.utc).isoformat()
+    run = _results.provenance("discretisation.py")
     rows = []
     for v in variants:
         rows.append(run_variant(v, args))
@@ -98,10 +95,8 @@ def main() -> None:
     table = _table(rows, args.steps)
     print("\n" + table)
     _results.write_json(args.out, {
-        "command": " ".join(["python", "benchmarks/discretisation.py", *sys.argv[1:]]),
-        "started_utc": started,
+        **run,
         "machine": _results.machine(),
-        "source": source,
         "rtol": DISCRETISATION_RTOL,
         "table": table,
         "variants": rows,

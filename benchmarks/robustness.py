@@ -32,9 +32,7 @@ source.
 
 import argparse
 import dataclasses
-import datetime
 import json
-import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -208,8 +206,7 @@ def main() -> None:
             p.error(f"--reference {args.reference} lacks the variant(s) {missing}")
         reference_run = {"path": str(args.reference), "command": old["command"],
                          "source": old["source"]}  # fmt: skip
-    source = _results.source()
-    started = datetime.datetime.now(datetime.timezone.utc).isoformat()
+    run = _results.provenance("robustness.py")
     rows = []
     for v in variants:
         rows.append(run_variant(v, args, references.get(v.name)))
@@ -217,10 +214,8 @@ def main() -> None:
     table = _table(rows)
     print("\n" + table)
     _results.write_json(args.out, {
-        "command": " ".join(["python", "benchmarks/robustness.py", *sys.argv[1:]]),
-        "started_utc": started,
+        **run,
         "machine": _results.machine(),
-        "source": source,
         "as_good_rtol": _variants.AS_GOOD_RTOL,
         "reference_run": reference_run,
         "table": table,
