@@ -1,7 +1,7 @@
 """nash_jax: batched, differentiable open-loop Nash equilibria of differential games.
 
-Float64: the BVP entry points (`intersection`, `solve`) switch JAX to float64
-(`jax_enable_x64`) when called; arrays made before that keep their dtype.
+Float64: the BVP entry points (the game constructors of `nash_jax.games`, `solve`) switch
+JAX to float64 (`jax_enable_x64`) when called; arrays made before that keep their dtype.
 
 XLA:CPU: jaxlib 0.10's YNNPACK reduction fusion runs the small reductions of the
 autodiff-derived vector fields several times slower (jax-ml/jax#37465, and a wrong-result bug
@@ -32,7 +32,7 @@ _split_cpu_into_devices()
 
 from ._compilation_cache import enable_compilation_cache as enable_compilation_cache
 from ._equilibria import Equilibria as Equilibria, GuessStatus as GuessStatus
-from ._game import AbstractGame as AbstractGame
+from ._game import AbstractCollisionGame as AbstractCollisionGame, AbstractGame as AbstractGame
 from ._guesses import constant_control_guess as constant_control_guess
 from ._integrate import RK4 as RK4
 from ._pmp import (
@@ -62,6 +62,7 @@ from .games._intersection import (
     IntersectionGame as IntersectionGame,
     intersection as intersection,
 )
+from . import games as games
 from ._sampling import latin_hypercube as latin_hypercube
 from .data import (
     equilibria_on_grid as equilibria_on_grid,

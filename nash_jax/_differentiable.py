@@ -44,7 +44,7 @@ class DifferentiableEquilibrium(eqx.Module):
     - `x0 (n,)`, `t0 ()`: the game solved, on `[t0, T]`.
     - `ts (K,)`: the grid `linspace(t0, T, K)` (every RK4 step). It moves with `t0`, so a
       derivative in `t0` of a grid field is that of the solution at the moving grid point.
-    - `states (K, n)`, `costates (K, P, n)` (SPEC.md's sign), `controls (K, P)`.
+    - `states (K, n)`, `costates (K, P, n)` (SPEC.md's sign), `controls (K, m)` (`m` control entries).
     - `values (P,)`: each player's cost, the running losses integrated by the same RK4
       steps plus the terminal loss.
     - `residual ()`: max-abs shooting residual of the full system at Newton's last
@@ -64,7 +64,7 @@ class DifferentiableEquilibrium(eqx.Module):
     ts: Float[Array, " K"]
     states: Float[Array, "K n"]
     costates: Float[Array, "K P n"]
-    controls: Float[Array, "K P"]
+    controls: Float[Array, "K m"]
     values: Float[Array, " P"]
     residual: Float[Array, ""]
     converged: Bool[Array, ""]

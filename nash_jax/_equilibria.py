@@ -62,7 +62,7 @@ class Equilibria(eqx.Module):
       "Choosing the discretisation").
     - `ts (N, K)`: time grid over `[t0, T]` (every RK4 step).
     - `states (N, K, n)`, `costates (N, K, P, n)` (player `i`'s co-state on the joint state,
-      SPEC.md's sign), `controls (N, K, P)`.
+      SPEC.md's sign), `controls (N, K, m)` (`m = game.control_dim` entries).
     - `guess_values (N, S, P)`, `guess_converged (N, S)`, `guess_residual (N, S)`,
       `guess_iterations (N, S)` (Newton iterations over every stage the start ran in),
       `guess_status (N, S)` (a `GuessStatus`): the same for every start, so no failure is
@@ -81,7 +81,7 @@ class Equilibria(eqx.Module):
     ts: Float[Array, "N K"]
     states: Float[Array, "N K n"]
     costates: Float[Array, "N K P n"]
-    controls: Float[Array, "N K P"]
+    controls: Float[Array, "N K m"]
     distinct: Int[Array, " N"]
     confident: Bool[Array, " N"]
     discretisation_error: Float[Array, " N"]

@@ -4,15 +4,18 @@ import abc
 
 import equinox as eqx
 import jax.numpy as jnp
-from jaxtyping import Array, Float
+import numpy as np
+from jaxtyping import Array, Bool, Float
 
 
 class AbstractGame(eqx.Module):
     """An N-player general-sum differential game on a finite horizon.
 
-    Each player `i` has one scalar control `u_i` in the box
-    `[control_lower[i], control_upper[i]]`, a running loss `l_i(x, u_i)` and a terminal
-    loss `g_i(x)`; the joint state `x` evolves by `x' = f(x, u)`. Player `i` minimises
+    The controls of all players form one flat vector `u` of `m` entries in the box
+    `[control_lower, control_upper]`; player `i` owns the entries `player_controls[i]`
+    (its control `u_i` in R^{m_i}; by default one scalar control per player, entry `i`).
+    Each player has a running loss `l_i(x, u)` and a terminal loss `g_i(x)`; the joint
+    state `x` evolves by `x' = f(x, u)`, nonlinear in both. Player `i` minimises
     `V_i = int_{t0}^{T} l_i dt + g_i(x(T))`.
 
     Subclasses are final and provide the abstract attributes and methods below. Everything
@@ -21,30 +24,49 @@ class AbstractGame(eqx.Module):
 
     Conventions:
     - `running_loss(x, u)` returns all players' losses `(P,)`; entry `i` may depend on `u`
-      only through `u[i]`.
-    - `control_law` is `"quadratic"` when each `H_i` is concave quadratic in `u_i` and does
-      not couple `u_i` to `u_{-i}` (control-affine dynamics, loss quadratic in `u_i`): the
-      box-constrained maximiser is then exact in closed form. Otherwise `"projected"`: a
-      fixed number of projected Newton iterations on each player's Hamiltonian.
+      only through player `i`'s own entries `u[player_controls[i]]`.
+    - `control_law` is `"quadratic"` when each `H_i` is concave quadratic in each of its
+      own control entries with no cross terms (no `u_j u_k` term in any `H_i` for `j != k`:
+      control-affine dynamics, a loss that is a sum of concave-quadratic terms per entry):
+      the box-constrained maximiser is then exact in closed form (the unconstrained
+      maximiser clipped to the box). Otherwise `"projected"`: a fixed number of projected
+      Newton iterations on each player's Hamiltonian over its own entries (with the full
+      Hessian block of a vector control on the entries off their bounds), which any
+      Hamiltonian that is smooth and strictly concave in `u_i` satisfies to round-off.
+    - `player_controls` is a property; a game with vector controls overrides it (a
+      property too, not a field) with one tuple of entries per player, e.g.
+      `((0, 1), (2, 3))` for two players with two controls each.
     """
 
     n_players: eqx.AbstractVar[int]
     state_dim: eqx.AbstractVar[int]
     player_states: eqx.AbstractVar[tuple[tuple[int, ...], ...]]
     horizon: eqx.AbstractVar[Float[Array, ""]]
-    control_lower: eqx.AbstractVar[Float[Array, " players"]]
-    control_upper: eqx.AbstractVar[Float[Array, " players"]]
+    control_lower: eqx.AbstractVar[Float[Array, " controls"]]
+    control_upper: eqx.AbstractVar[Float[Array, " controls"]]
     control_law: eqx.AbstractClassVar[str]
+
+    @property
+    def player_controls(self) -> tuple[tuple[int, ...], ...]:
+        """The entries of the control vector `u` each player owns: one tuple per player,
+        together a partition of `0..m-1`. The default is one scalar control per player
+        (`((0,), (1,), ...)`)."""
+        return tuple((i,) for i in range(self.n_players))
+
+    @property
+    def control_dim(self) -> int:
+        """`m`, the length of the joint control vector `u` (of `control_lower`)."""
+        return int(sum(len(c) for c in self.player_controls))
 
     @abc.abstractmethod
     def dynamics(
-        self, x: Float[Array, " state"], u: Float[Array, " players"]
+        self, x: Float[Array, " state"], u: Float[Array, " controls"]
     ) -> Float[Array, " state"]:
         """The joint dynamics `f(x, u)`."""
 
     @abc.abstractmethod
     def running_loss(
-        self, x: Float[Array, " state"], u: Float[Array, " players"]
+        self, x: Float[Array, " state"], u: Float[Array, " controls"]
     ) -> Float[Array, " players"]:
         """The running losses `l_i(x, u_i)` of all players."""
 
@@ -52,22 +74,29 @@ class AbstractGame(eqx.Module):
     def terminal_loss(self, x: Float[Array, " state"]) -> Float[Array, " players"]:
         """The terminal losses `g_i(x)` of all players."""
 
-    def guess_controls(self) -> tuple[Float[Array, "guesses players"], ...]:
+    def guess_controls(self) -> tuple[Float[Array, "guesses controls"], ...]:
         """Constant controls from which the solver starts Newton, in tiers: every state
         tries the first tier; a later tier runs only for the states with fewer than
         `SolverOptions.min_converged` converged starts (with the default 1: the states
         none of whose guesses converged).
 
-        The default is one tier: every player at the centre of its box, all players at
-        either bound, and each player alone at either bound. Games override it with
-        families that cover their equilibrium types.
+        The default is one tier: every control at the centre of its box, all at either
+        bound, each player alone with all its controls at either bound (the others at the
+        centre) and, for a player with a vector control, each of its entries alone at
+        either bound (e.g. swerving left or right at constant speed). Games override it
+        with families that cover their equilibrium types.
         """
         lo, hi = self.control_lower, self.control_upper
         mid = 0.5 * (lo + hi)
         rows = [mid, lo, hi]
-        for i in range(self.n_players):
-            rows.append(mid.at[i].set(hi[i]))
-            rows.append(mid.at[i].set(lo[i]))
+        for own in self.player_controls:
+            entries = jnp.asarray(own)
+            rows.append(mid.at[entries].set(hi[entries]))
+            rows.append(mid.at[entries].set(lo[entries]))
+            if len(own) > 1:
+                for j in own:
+                    rows.append(mid.at[j].set(hi[j]))
+                    rows.append(mid.at[j].set(lo[j]))
         return (jnp.stack(rows),)
 
     def continuation(self) -> tuple["AbstractGame", ...]:
@@ -87,3 +116,56 @@ class AbstractGame(eqx.Module):
     ) -> tuple[Float[Array, " state"], Float[Array, " state"]] | None:
         """The box of initial states the game is studied on, or `None` if unbounded."""
         return None
+
+
+class AbstractCollisionGame(AbstractGame):
+    """A game whose players can collide, with a test of a joint state for collision.
+
+    The data layer uses it to count and reject colliding equilibria
+    (`nash_jax.data.collisions`, `SplitSpec(reject_collisions=True)`), and plots draw
+    colliding trajectories apart. What counts as a collision is the game's (two cars in
+    the intersection's box, cars or drones closer than a threshold); it need not be the
+    smooth penalty the losses use.
+    """
+
+    @abc.abstractmethod
+    def in_collision(self, x: Float[Array, " state"]) -> Bool[Array, ""]:
+        """Whether the joint state `x` is a collision (a traceable boolean scalar)."""
+
+
+def check_game(game: AbstractGame, caller: str) -> None:
+    """Raise `ValueError` naming `caller` where `game`'s declared sizes disagree: the
+    control bounds must be finite `(m,)` arrays with `control_lower <= control_upper`,
+    `player_controls` a partition of `0..m-1` with at least one entry per player, and
+    `player_states` one tuple per player of entries in `0..n-1`."""
+    P, n = game.n_players, game.state_dim
+    owned = game.player_controls
+    if len(owned) != P or any(len(c) == 0 for c in owned):
+        raise ValueError(
+            f"{caller}: the game's `player_controls` must hold one non-empty tuple per player "
+            f"({P} players), got {owned!r}"
+        )
+    m = sum(len(c) for c in owned)
+    if sorted(int(j) for c in owned for j in c) != list(range(m)):
+        raise ValueError(
+            f"{caller}: the game's `player_controls` must partition the control entries "
+            f"0..{m - 1}, got {owned!r}"
+        )
+    lo, hi = (np.asarray(a, dtype=float) for a in (game.control_lower, game.control_upper))
+    if lo.shape != (m,) or hi.shape != (m,):
+        raise ValueError(
+            f"{caller}: the game's `control_lower` and `control_upper` must have shape ({m},) "
+            f"(one bound per control entry), got {lo.shape} and {hi.shape}"
+        )
+    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(lo <= hi)):
+        raise ValueError(
+            f"{caller}: the game's control bounds must be finite with control_lower <= "
+            f"control_upper, got {lo} and {hi}"
+        )
+    if len(game.player_states) != P or any(
+        not 0 <= int(j) < n for c in game.player_states for j in c
+    ):
+        raise ValueError(
+            f"{caller}: the game's `player_states` must hold one tuple of state entries in "
+            f"0..{n - 1} per player, got {game.player_states!r}"
+        )

@@ -3,11 +3,12 @@
 import diffrax
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
 from ._game import AbstractGame
 from ._integrate import RK4, integrate_fixed, pack
-from ._pmp import terminal_costates
+from ._pmp import control_owners, terminal_costates
 from ._shooting import ShootingUnknowns
 
 
@@ -22,15 +23,16 @@ def constant_control_guess(
     """Shooting unknowns for the trajectory driven by constant `controls` from `x0`.
 
     States: the dynamics integrated under the (clipped) constant controls. Co-states: for
-    each player, the component along its control direction `b_i = df/du_i` that makes
-    `dH_i/du_i = 0` at that control (`lambda_i . b_i = dl_i/du_i`), plus the rest of the
-    terminal co-state `-grad_x g_i(x(T))` orthogonal to `b_i`. For the intersection game this
-    is the classic guess `lambda_i[v_i] = 2 a_i`, `lambda_i[d_i] = alpha`.
+    each player, the terminal co-state `-grad_x g_i(x(T))` corrected within the span of its
+    control directions `b_j = df/du_j` (its own entries `j`) so that `dH_i/du_j = 0` at that
+    control (`lambda_i . b_j = dl_i/du_j`, the smallest such correction). For the
+    intersection game this is the classic guess `lambda_i[v_i] = 2 a_i`,
+    `lambda_i[d_i] = alpha`.
 
     **Arguments:**
     - `game`: the game.
     - `x0`: initial state `(n,)`; `t0`: initial time.
-    - `controls`: constant controls `(P,)`, clipped to the box.
+    - `controls`: constant controls `(m,)`, clipped to the box.
     - `num_segments`: `M`; the guess is evaluated at the `M` segment starts.
     - `steps_per_segment`: RK4 steps for the state rollout.
 
@@ -44,12 +46,23 @@ def constant_control_guess(
     xs, x_end = xs[:-1:steps_per_segment], xs[-1]
     lam_end = terminal_costates(game, x_end)
 
+    owner = control_owners(game)
+
     def costates_at(x):
-        b = jax.jacfwd(game.dynamics, argnums=1)(x, u).T  # (P, n): row i = df/du_i
-        dl = jnp.diagonal(jax.jacfwd(game.running_loss, argnums=1)(x, u))  # dl_i/du_i
-        bb = jnp.sum(b * b, axis=1)
-        along = jnp.sum(lam_end * b, axis=1) / bb
-        return lam_end + ((dl - along) / bb)[:, None] * b
+        b = jax.jacfwd(game.dynamics, argnums=1)(x, u).T  # (m, n): row j = df/du_j
+        dl = jax.jacfwd(game.running_loss, argnums=1)(x, u)[owner, np.arange(len(owner))]
+        rows = []
+        for i, own in enumerate(game.player_controls):
+            bi, lam = b[np.asarray(own)], lam_end[i]
+            mismatch = dl[np.asarray(own)] - bi @ lam  # (m_i,)
+            if len(own) == 1:
+                rows.append(lam + (mismatch / jnp.sum(bi * bi)) * bi[0])
+            else:
+                gram = bi @ bi.T
+                scale = jnp.trace(gram) / len(own)
+                coeff = jnp.linalg.solve(gram + 1e-12 * scale * jnp.eye(len(own)), mismatch)
+                rows.append(lam + coeff @ bi)
+        return jnp.stack(rows)
 
     lams = jax.vmap(costates_at)(xs)
     nodes = jax.vmap(pack)(xs[1:], lams[1:])

@@ -56,7 +56,9 @@ def game_metadata(game: AbstractGame) -> dict[str, Any]:
     """
     params = {f.name: _jsonable(getattr(game, f.name)) for f in dataclasses.fields(game)}
     out: dict[str, Any] = {"class": type(game).__name__, "params": params}
-    if hasattr(game, "collision_zone"):
+    from .games._intersection import IntersectionGame
+
+    if isinstance(game, IntersectionGame):
         out["collision_zone"] = [float(np.asarray(a)) for a in game.collision_zone()]
     box = game.initial_state_box()
     if box is not None:

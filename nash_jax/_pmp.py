@@ -8,6 +8,7 @@ so the co-states of all players form a `(P, n)` array.
 
 import equinox as eqx
 import jax
+import jax.scipy.linalg
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
@@ -21,7 +22,7 @@ def hamiltonians(
     game: AbstractGame,
     x: Float[Array, " state"],
     costates: Float[Array, "players state"],
-    u: Float[Array, " players"],
+    u: Float[Array, " controls"],
 ) -> Float[Array, " players"]:
     """Every player's Hamiltonian `H_i = lambda_i^T f(x, u) - l_i(x, u_i)`.
 
@@ -29,7 +30,7 @@ def hamiltonians(
     - `game`: the game.
     - `x`: joint state `(n,)`.
     - `costates`: co-states `(P, n)`, row `i` is player `i`'s.
-    - `u`: controls `(P,)`.
+    - `u`: the joint control vector `(m,)`.
 
     **Returns:** `(P,)` Hamiltonians.
     """
@@ -37,60 +38,116 @@ def hamiltonians(
     return jnp.sum(costates * game.dynamics(x, u), axis=-1) - game.running_loss(x, u)
 
 
+def control_owners(game: AbstractGame) -> np.ndarray:
+    """For each control entry `j`, the player who owns it, `(m,)` (static)."""
+    owner = np.empty(game.control_dim, dtype=int)
+    for i, entries in enumerate(game.player_controls):
+        owner[list(entries)] = i
+    return owner
+
+
 def _own_hamiltonian_derivatives(game, x, costates, u):
-    """`dH_i/du_i` and `d2H_i/du_i^2` at `u`, for every player `i`.
+    """`dH_{o(j)}/du_j` for every control entry `j` (owner `o(j)`), and the second
+    derivatives: `d2H_{o(j)}/du_j^2` `(m,)` for the `"quadratic"` law, otherwise the
+    matrix `d2H_{o(j)}/du_j du_k` `(m, m)` (of which the projected step uses the
+    blocks of each player's own entries).
 
     One forward-mode Jacobian of all Hamiltonians in all controls gives the first
-    derivatives (its diagonal). For the `"quadratic"` law, whose Hamiltonians do not
-    couple `u_i` to `u_{-i}`, one more JVP along all controls at once gives the second
-    derivatives exactly; otherwise the diagonal of the full second-derivative Jacobian.
-    (Cheaper than a grad and a JVP per player under the shooting Jacobian.)
+    derivatives. For the `"quadratic"` law, whose Hamiltonians have no cross terms, one
+    more JVP along all controls at once gives the second derivatives exactly. (Cheaper
+    than a grad and a JVP per player under the shooting Jacobian.)
     """
+    owner = control_owners(game)
+    entries = np.arange(len(owner))
 
     def first(v):
-        return jnp.diagonal(jax.jacfwd(lambda w: hamiltonians(game, x, costates, w))(v))
+        return jax.jacfwd(lambda w: hamiltonians(game, x, costates, w))(v)[owner, entries]
 
     if game.control_law == "quadratic":
         return jax.jvp(first, (u,), (jnp.ones_like(u),))
-    return first(u), jnp.diagonal(jax.jacfwd(first)(u))
+    return first(u), jax.jacfwd(first)(u)
+
+
+def _diagonal_step(g, h, lo, hi):
+    """Newton's step on each entry alone; where the Hamiltonian is not concave in it,
+    a step to the bound the gradient points at."""
+    return jnp.where(h < 0, -g / jnp.where(h < 0, h, -1.0), jnp.sign(g) * (hi - lo))
+
+
+def _block_step(g, hess, u, lo, hi):
+    """A projected Newton step (Bertsekas) of one player's vector control: the entries
+    on a bound with the gradient pointing outwards stay fixed; on the others Newton's
+    step with the Hessian block, where that block is negative definite (else the
+    entrywise step)."""
+    fixed = ((u <= lo) & (g < 0)) | ((u >= hi) & (g > 0))
+    free = ~fixed
+    pair = free[:, None] & free[None, :]
+    reduced = jnp.where(pair, -hess, 0.0) + jnp.diag(jnp.where(free, 0.0, 1.0))
+    chol = jnp.linalg.cholesky(reduced)
+    newton = jax.scipy.linalg.cho_solve((chol, True), jnp.where(free, g, 0.0))
+    definite = jnp.all(jnp.isfinite(chol))
+    fallback = _diagonal_step(g, jnp.diagonal(hess), lo, hi)
+    return jnp.where(definite, jnp.where(free, newton, 0.0), fallback)
+
+
+def _projected_step(g, h, u, lo, hi, blocks):
+    """One simultaneous projected Newton step of every player: entrywise for scalar
+    controls, `_block_step` for each vector control (`blocks`: their entries)."""
+    step = _diagonal_step(g, jnp.diagonal(h), lo, hi)
+    for c in blocks:
+        step = step.at[c].set(_block_step(g[c], h[np.ix_(c, c)], u[c], lo[c], hi[c]))
+    return step
 
 
 def equilibrium_controls(
     game: AbstractGame,
     x: Float[Array, " state"],
     costates: Float[Array, "players state"],
-) -> Float[Array, " players"]:
-    """The control law `u_i = argmax_{u_i in [lo_i, hi_i]} H_i(x, lambda_i, u)`.
+) -> Float[Array, " controls"]:
+    """The control law `u_i = argmax_{u_i in box_i} H_i(x, lambda_i, u)` of every player.
 
     For `game.control_law == "quadratic"` one Newton step from the box centre is the exact
     unconstrained maximiser; clipping it to the box is the exact constrained one. For
-    `"projected"`, simultaneous projected Newton iterations (a fixed count, so the law is
-    differentiable and `vmap`-able).
+    `"projected"`, simultaneous projected Newton iterations from the box centre (per
+    scalar control Newton's step clipped to the box; per vector control a projected
+    Newton step with the Hessian block of its entries off their bounds): a fixed count
+    run without derivatives, then one more step through which derivatives flow with the
+    step's Hessian held fixed. At the maximiser that step's derivative is the implicit
+    function theorem's, `du_F = -H_FF^{-1} dg_F` on the entries off their bounds and zero
+    on the others, so the shooting Jacobians see the exact derivative of the law at the
+    cost of one step instead of the derivatives of every iteration.
 
     **Arguments:**
     - `game`: the game.
     - `x`: joint state `(n,)`.
     - `costates`: co-states `(P, n)`.
 
-    **Returns:** `(P,)` controls inside the box.
+    **Returns:** `(m,)` controls inside the box.
     """
     lo, hi = game.control_lower, game.control_upper
     u = 0.5 * (lo + hi)
-    iterations = 1 if game.control_law == "quadratic" else _PROJECTED_NEWTON_ITERATIONS
-    for _ in range(iterations):
+    if game.control_law == "quadratic":
         g, h = _own_hamiltonian_derivatives(game, x, costates, u)
-        # A maximiser needs h < 0; where the Hamiltonian is not concave, step to the bound
-        # the gradient points at.
-        step = jnp.where(h < 0, -g / jnp.where(h < 0, h, -1.0), jnp.sign(g) * (hi - lo))
-        u = jnp.clip(u + step, lo, hi)
-    return u
+        return jnp.clip(u + _diagonal_step(g, h, lo, hi), lo, hi)
+    blocks = [np.asarray(c) for c in game.player_controls if len(c) > 1]
+    fixed = jax.lax.stop_gradient((game, x, costates))
+
+    def iterate(_, u):
+        game0, x0, lam0 = fixed
+        lo0, hi0 = game0.control_lower, game0.control_upper
+        g, h = _own_hamiltonian_derivatives(game0, x0, lam0, u)
+        return jnp.clip(u + _projected_step(g, h, u, lo0, hi0, blocks), lo0, hi0)
+
+    u = jax.lax.stop_gradient(jax.lax.fori_loop(0, _PROJECTED_NEWTON_ITERATIONS, iterate, u))
+    g, h = _own_hamiltonian_derivatives(game, x, costates, u)
+    return jnp.clip(u + _projected_step(g, jax.lax.stop_gradient(h), u, lo, hi, blocks), lo, hi)
 
 
 def costate_dynamics(
     game: AbstractGame,
     x: Float[Array, " state"],
     costates: Float[Array, "players state"],
-    u: Float[Array, " players"],
+    u: Float[Array, " controls"],
 ) -> Float[Array, "players state"]:
     """`lambda_i' = -grad_x H_i(x, lambda_i, u)` at fixed controls `u`.
 

@@ -39,8 +39,8 @@ def _box(game_or_box) -> tuple[np.ndarray, np.ndarray]:
         )
     if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
         raise ValueError("latin_hypercube: the box must be finite")
-    if not np.all(lo < hi):
-        raise ValueError(f"latin_hypercube: need lo < hi in every entry, got lo={lo}, hi={hi}")
+    if not np.all(lo <= hi):
+        raise ValueError(f"latin_hypercube: need lo <= hi in every entry, got lo={lo}, hi={hi}")
     return lo, hi
 
 
@@ -58,7 +58,8 @@ def latin_hypercube(
     **Arguments:**
     - `game_or_box`: a game (its `initial_state_box()` is used; for
       `nash_jax.intersection()` that is `d_i in [15, 20]`, `v_i in [18, 25]`) or a pair
-      `(lo, hi)` of vectors with `lo < hi`.
+      `(lo, hi)` of vectors with `lo <= hi` (an entry with `lo == hi` is that value in
+      every sample, e.g. a fixed initial speed).
     - `n`: number of samples, `>= 1`.
     - `seed`: integer seed; the same seed gives the same samples. `None` draws fresh
       entropy.
@@ -74,4 +75,4 @@ def latin_hypercube(
     lo, hi = _box(game_or_box)
     sampler = qmc.LatinHypercube(lo.size, **{_RNG_KEYWORD: np.random.default_rng(seed)})
     unit = sampler.random(int(n))
-    return qmc.scale(unit, lo, hi)
+    return unit * (hi - lo) + lo  # qmc.scale's arithmetic, allowing lo == hi

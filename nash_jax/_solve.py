@@ -12,7 +12,7 @@ from jaxtyping import ArrayLike, Float
 
 from ._devices import DEVICE_AXIS, device_mesh, map_device_blocks, map_over_devices
 from ._equilibria import Equilibria, GuessStatus
-from ._game import AbstractGame
+from ._game import AbstractGame, check_game
 from ._guesses import constant_control_guess
 from ._integrate import segment_trajectory, unpack
 from ._pmp import active_components, equilibrium_controls, jacobian_sparsity
@@ -468,6 +468,7 @@ def _check_inputs(game: AbstractGame, x0, t0, guesses):
             "started from `solve`'s result: differentiable in x0, t0 and the game) or "
             "`nash_jax.value_gradients`; call `solve` outside the transformation"
         )
+    check_game(game, "solve")
     n = game.state_dim
     x0 = _floats("x0", x0)
     shape = x0.shape
@@ -495,19 +496,19 @@ def _check_inputs(game: AbstractGame, x0, t0, guesses):
         guesses = _floats("guesses", guesses)
         if guesses.ndim != 2:
             raise ValueError(
-                f"solve: `guesses` must have shape (G, {game.n_players}) with G >= 1 (or be a "
+                f"solve: `guesses` must have shape (G, {game.control_dim}) with G >= 1 (or be a "
                 f"sequence of such tiers), got shape {guesses.shape}"
             )
     if len(guesses) == 0:
-        raise ValueError(f"solve: `guesses` must hold at least one guess of shape ({game.n_players},)")
+        raise ValueError(f"solve: `guesses` must hold at least one guess of shape ({game.control_dim},)")
     if not isinstance(guesses, (tuple, list)) or np.ndim(guesses[0]) == 1:
         guesses = (guesses,)  # one array of guesses: a single tier
     tiers = []
     for tier in guesses:
         tier = _floats("guesses", tier)
-        if tier.ndim != 2 or tier.shape[1] != game.n_players or tier.shape[0] == 0:
+        if tier.ndim != 2 or tier.shape[1] != game.control_dim or tier.shape[0] == 0:
             raise ValueError(
-                f"solve: `guesses` must have shape (G, {game.n_players}) with G >= 1 (or be "
+                f"solve: `guesses` must have shape (G, {game.control_dim}) with G >= 1 (or be "
                 f"a sequence of such tiers), got a tier of shape {tier.shape}"
             )
         if not np.all(np.isfinite(tier)):
@@ -521,7 +522,7 @@ def solve(
     x0: Float[ArrayLike, "N n"] | Float[ArrayLike, " n"],
     t0: Float[ArrayLike, ""] | Float[ArrayLike, " N"] = 0.0,
     *,
-    guesses: Float[ArrayLike, "G P"] | None = None,
+    guesses: Float[ArrayLike, "G m"] | None = None,
     warm_start=None,
     options: SolverOptions = SolverOptions(),
     batch_size: int | None = 512,
@@ -546,7 +547,8 @@ def solve(
     - `game`: the game, e.g. `nash_jax.intersection()`.
     - `x0`: initial states `(N, n)` or one state `(n,)`.
     - `t0`: initial time(s) in `[0, T)`, a scalar or `(N,)`; the game is played on `[t0, T]`.
-    - `guesses`: constant controls `(G, P)` to start Newton from, or a sequence of such
+    - `guesses`: constant controls `(G, m)` (`m = game.control_dim` entries, one per
+      control entry) to start Newton from, or a sequence of such
       tiers: a later tier runs only for the states with fewer than
       `options.min_converged` converged starts. Default `game.guess_controls()`. The
       `guess_*` outputs index the tiers' rows in order, then `warm_start`'s column (if

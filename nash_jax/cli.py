@@ -23,6 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .games._catalogue import CATALOGUE, GAME_CLASSES, catalogue_game, game_from_metadata
+
 EXIT_OK = 0
 EXIT_USAGE = 2
 
@@ -125,11 +127,15 @@ def _parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser(
         "solve",
-        help="solve N Latin-hypercube initial states of X0 and save the equilibria",
-        description="Draw N Latin-hypercube initial states from X0 (d_i in [15, 20] m, "
-        "v_i in [18, 25] m/s), solve each game with nash_jax.solve from the default 7 "
-        "guesses, and write the equilibria to an .npz file.",
+        help="solve N Latin-hypercube initial states of a game's box and save the equilibria",
+        description="Draw N Latin-hypercube initial states from the game's initial-state "
+        "box (the intersection's X0: d_i in [15, 20] m, v_i in [18, 25] m/s), solve each "
+        "with nash_jax.solve from the game's default guesses, and write the equilibria to "
+        "an .npz file.",
     )
+    s.add_argument("--game", choices=tuple(CATALOGUE), default="intersection",
+                   help="the catalogue game to solve, in its default variant, on its default "
+                   "box of initial states (docs/GAMES.md; default intersection, the paper's)")  # fmt: skip
     s.add_argument("--n", type=_positive_int, required=True, help="number of initial states")
     s.add_argument("--seed", type=_nonnegative_int, default=0, help="Latin-hypercube seed (default 0)")
     s.add_argument("--out", type=Path, required=True, help="output .npz file")
@@ -138,6 +144,8 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--batch-size", type=_positive_int, default=512,
                    help="`batch_size` of nash_jax.solve: the size of one compiled batch "
                    "(default 512)")  # fmt: skip
+    s.add_argument("--plot", action="store_true",
+                   help="also draw the trajectories to the --out path with .png")  # fmt: skip
     s.add_argument("--no-progress", action="store_true", help="no progress bar")
 
     p = sub.add_parser(
@@ -180,6 +188,10 @@ def _parser() -> argparse.ArgumentParser:
     d.add_argument("words", nargs="*", metavar="inspect DIR",
                    help="`inspect DIR` to check and summarise an existing dataset")  # fmt: skip
     d.add_argument("--out", type=Path, default=None, help="dataset directory to build")
+    d.add_argument("--game", choices=tuple(CATALOGUE), default="intersection",
+                   help="the catalogue game, in its default variant (default intersection; "
+                   "the test split rejects collisions, so a game without a collision test "
+                   "needs --split without test)")  # fmt: skip
     d.add_argument("--split", choices=("train", "acquisition", "test", "validation"),
                    action="append", default=None,
                    help="build only this split (repeatable; default all four)")  # fmt: skip
@@ -251,17 +263,19 @@ def _solve(args: argparse.Namespace) -> int:
         raise _UsageError(f"--out must name an .npz file, got {str(args.out)!r}")
     if args.out.exists() and args.out.is_dir():
         raise _UsageError(f"--out {str(args.out)!r} is a directory")
-    game = nash_jax.intersection()
+    game = catalogue_game(args.game)
     T = float(game.horizon)
     if not 0.0 <= args.t0 < T:
         raise _UsageError(f"--t0 must lie in [0, T) = [0, {T:g}), got {args.t0:g}")
     writable_file(args.out, "--out")
+    if args.plot:
+        writable_file(args.out.with_suffix(".png"), "--out")
     options = nash_jax.SolverOptions()
     tiers = game.guess_controls()
     guesses = np.concatenate([np.asarray(t) for t in tiers])
     x0 = nash_jax.latin_hypercube(game, args.n, seed=args.seed)
     print(
-        f"nash-jax solve: {args.n} Latin-hypercube states of X0 (seed {args.seed}), "
+        f"nash-jax solve: {args.game}, {args.n} Latin-hypercube states of its box (seed {args.seed}), "
         f"t0 = {args.t0:g}, {guesses.shape[0]} guesses, batch_size {args.batch_size}",
         file=sys.stderr,
     )
@@ -284,10 +298,34 @@ def _solve(args: argparse.Namespace) -> int:
         "wall_time_s": wall,
         "first_report_s": progress.first_seconds,
         "command": ["nash-jax", *args.argv],
+        "catalogue_name": args.game,
     }
     save_equilibria(args.out, eq, game, options, args.seed, guesses=guesses, extra=extra)
     _print_summary(eq, wall, progress.first_seconds, args.out)
+    if args.plot:
+        _draw(eq, args.out.with_suffix(".png"), game=game, guesses=guesses)
     return EXIT_OK
+
+
+def _draw(eq, out: Path, *, game=None, zone=None, color_by: str = "first", guesses=None) -> None:
+    """Draw `eq` to `out` and say so: the two-player intersection (a `game` of that
+    class, or a saved file's collision `zone`) in the `(d_1, d_2)` plane (the paper's
+    Fig. 2a), any other `game` against time (`nash_jax._plot_game`)."""
+    from ._plot import plot_trajectories
+    from ._plot_game import plot_game_trajectories
+    from .games._intersection import IntersectionGame
+
+    converged = np.asarray(eq.converged, dtype=bool)
+    drawn = (f"drew {int(converged.sum())} of {converged.size} trajectories "
+             f"({int((~converged).sum())} unconverged excluded)")  # fmt: skip
+    if game is None or (isinstance(game, IntersectionGame) and game.n_players == 2):
+        if zone is None:
+            zone = tuple(float(a) for a in game.collision_zone())
+        plot_trajectories(eq, zone, out, color_by=color_by, guesses=guesses)
+        print(f"{drawn}; collision zone [{zone[0]:g}, {zone[1]:g}]^2; wrote {out}")
+    else:
+        plot_game_trajectories(eq, game, out)
+        print(f"{drawn} against time; wrote {out}")
 
 
 def search_summary(eq) -> str:
@@ -343,7 +381,6 @@ def _print_summary(eq, wall: float, first: float | None, out: Path) -> None:
 
 def _plot(args: argparse.Namespace) -> int:
     from ._io import collision_zone_from_metadata, load_equilibria
-    from ._plot import plot_trajectories
 
     if args.dataset is not None:
         return _plot_dataset(args)
@@ -359,16 +396,15 @@ def _plot(args: argparse.Namespace) -> int:
     if out.suffix.lower() != ".png":
         raise _UsageError(f"--out must name a .png file, got {str(out)!r}")
     writable_file(out, "--out")
-    zone = collision_zone_from_metadata(metadata)
+    game_meta = metadata.get("game", {})
     try:
-        plot_trajectories(eq, zone, out, color_by=args.color_by,
-                          guesses=metadata.get("guesses"))  # fmt: skip
+        if game_meta.get("class") in GAME_CLASSES and game_meta.get("class") != "IntersectionGame":
+            _draw(eq, out, game=game_from_metadata(game_meta), color_by=args.color_by)
+        else:
+            _draw(eq, out, zone=collision_zone_from_metadata(metadata), color_by=args.color_by,
+                  guesses=metadata.get("guesses"))  # fmt: skip
     except ValueError as e:
         raise _UsageError(f"{args.path}: {e}") from None
-    converged = np.asarray(eq.converged, dtype=bool)
-    print(f"drew {int(converged.sum())} of {converged.size} trajectories "
-          f"({int((~converged).sum())} unconverged excluded); collision zone "
-          f"[{zone[0]:g}, {zone[1]:g}]^2; wrote {out}")  # fmt: skip
     return EXIT_OK
 
 
@@ -450,7 +486,7 @@ def _data(args: argparse.Namespace) -> int:
             for s in splits
         )  # fmt: skip
     total = sum(s.size for s in splits)
-    print(f"nash-jax data: {', '.join(f'{s.name} {s.size} (seed {s.seed})' for s in splits)} "
+    print(f"nash-jax data: {args.game}: {', '.join(f'{s.name} {s.size} (seed {s.seed})' for s in splits)} "
           f"-> {args.out}", flush=True)  # fmt: skip
     bar = tqdm(total=total, unit="state", desc="data", disable=args.no_progress,
                file=sys.stderr, dynamic_ncols=True)  # fmt: skip
@@ -467,7 +503,7 @@ def _data(args: argparse.Namespace) -> int:
 
     try:
         manifest = nash_jax.generate_dataset(
-            args.out, nash_jax.intersection(), splits, batch_size=args.batch_size,
+            args.out, catalogue_game(args.game), splits, batch_size=args.batch_size,
             shard_size=args.shard_size, progress=progress,
         )  # fmt: skip
     except ValueError as e:
@@ -513,10 +549,16 @@ def _print_structure_summary(ds) -> None:
     or fitted now where the shards have none (format 1)."""
     from nash_jax.data import _structure
 
+    from .games._intersection import IntersectionGame
+
     try:
         game = ds.game()
     except ValueError as e:
         print(f"co-state structure: not available ({e})")
+        return
+    if not isinstance(game, IntersectionGame):
+        print(f"co-state structure: none (a {type(game).__name__} dataset; the structure is "
+              "the intersection game's)")  # fmt: skip
         return
     stored = ds.has_structure
     where = "stored in the shards" if stored else "fitted now: the shards do not store it"

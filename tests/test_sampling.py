@@ -49,12 +49,20 @@ def test_bad_n(n):
 
 
 def test_bad_box():
-    with pytest.raises(ValueError, match="lo < hi"):
-        latin_hypercube((np.zeros(2), np.array([1.0, 0.0])), 3)
+    with pytest.raises(ValueError, match="lo <= hi"):
+        latin_hypercube((np.zeros(2), np.array([1.0, -1.0])), 3)
     with pytest.raises(ValueError, match="one length"):
         latin_hypercube((np.zeros(2), np.ones(3)), 3)
     with pytest.raises(ValueError, match="pair"):
         latin_hypercube(5.0, 3)
+
+
+def test_an_entry_with_lo_equal_to_hi_is_fixed():
+    """A degenerate entry (e.g. a fixed initial speed) is that value in every sample; the
+    other entries are stratified as ever (one sample per stratum)."""
+    x = latin_hypercube((np.array([0.0, 2.0]), np.array([1.0, 2.0])), 6, seed=1)
+    np.testing.assert_array_equal(x[:, 1], 2.0)
+    np.testing.assert_array_equal(np.sort(np.floor(x[:, 0] * 6)), np.arange(6))
 
 
 class _NoBoxGame(nash_jax.AbstractGame):

@@ -39,10 +39,11 @@ import jax
 import numpy as np
 
 from .._equilibria import Equilibria
-from .._game import AbstractGame
+from .._game import AbstractCollisionGame, AbstractGame
 from .._io import atomic_write as _atomic_write, game_metadata, options_metadata
 from .._sampling import latin_hypercube
 from .._solve import SolverOptions, solve
+from ..games._intersection import IntersectionGame
 from ._grid import _samples, collisions, cost_to_go, default_times
 from ._structure import AMPLITUDE_TOL, TIME_TOL, fit_costate_structure, interaction_type
 
@@ -293,9 +294,23 @@ def _differences(a: Any, b: Any, prefix: str = "") -> list[str]:
 # ----------------------------------------------------------------------------------------
 
 
+def _default_sample_times(game, options, on_grid) -> np.ndarray:
+    """The paper's `0, 0.1, ..., T` where those are points of the solver's grid (the
+    intersection's `T = 3`), else the segment boundaries `T k / num_segments` (always on
+    the grid, e.g. for a horizon of 4 s)."""
+    T = float(game.horizon)
+    count = T / 0.1
+    if abs(count - round(count)) <= 1e-9:
+        times = default_times(game)
+        if on_grid(times).all():
+            return times
+    return default_times(game, T / options.num_segments)
+
+
 def _has_structure(game: AbstractGame) -> bool:
-    """Whether the game's co-states have the paper's structure (the intersection game)."""
-    return hasattr(game, "alpha") and hasattr(game, "player_states")
+    """Whether the game's co-states have the paper's structure: the intersection game's
+    (`fit_costate_structure` fits its piecewise form, derived for that game)."""
+    return isinstance(game, IntersectionGame)
 
 
 def _structure_config(game: AbstractGame) -> dict | None:
@@ -363,7 +378,7 @@ def _solve_shard(game, x0, times, options, batch_size, spec, meta, structure) ->
     V = cost_to_go(eq, game)
     grid = _samples(eq, game, times, V)
     converged = np.asarray(eq.converged, dtype=bool)
-    collided = collisions(game, eq.states) if hasattr(game, "collision_zone") else np.zeros(len(x0), bool)
+    collided = collisions(game, eq.states) if isinstance(game, AbstractCollisionGame) else np.zeros(len(x0), bool)
     status = np.full(len(x0), KEPT, dtype=np.int8)
     status[~converged] = NOT_CONVERGED
     if spec.reject_collisions:
@@ -533,7 +548,8 @@ def generate_dataset(
     - `game`: the game, e.g. `nash_jax.intersection()`; it needs `initial_state_box()`
       (and `collision_zone()` for a split with `reject_collisions`).
     - `splits`: `SplitSpec`s, default `paper_splits()`.
-    - `times`: sample times, default `default_times(game)` (`0, 0.1, ..., T`).
+    - `times`: sample times, default `default_times(game)` (`0, 0.1, ..., T`) where those
+      lie on the solver's grid, else the segment boundaries `T k / num_segments`.
     - `options`, `batch_size`: passed to `nash_jax.solve`.
     - `shard_size`: states per shard, `>= 1`.
     - `log`: optional callback for one line of progress per shard.
@@ -561,17 +577,23 @@ def generate_dataset(
         raise ValueError(f"generate_dataset: split names must be distinct, got {names}")
     if isinstance(shard_size, bool) or not isinstance(shard_size, int) or shard_size < 1:
         raise ValueError(f"generate_dataset: `shard_size` must be an integer >= 1, got {shard_size!r}")
-    if any(s.reject_collisions for s in splits) and not hasattr(game, "collision_zone"):
+    if any(s.reject_collisions for s in splits) and not isinstance(game, AbstractCollisionGame):
         raise ValueError(
-            f"generate_dataset: {type(game).__name__} has no `collision_zone()`, needed by "
-            "a split with `reject_collisions`"
+            f"generate_dataset: {type(game).__name__} is not an AbstractCollisionGame (no "
+            "`in_collision`), needed by a split with `reject_collisions`"
         )
     if wait_timeout is not None and not wait_timeout > 0:
         raise ValueError(f"generate_dataset: `wait_timeout` must be None or > 0, got {wait_timeout!r}")
-    times = default_times(game) if times is None else np.atleast_1d(np.asarray(times, dtype=float))
     T = float(game.horizon)
     steps = options.num_segments * options.steps_per_segment
-    on_grid = np.abs(times * steps / T - np.rint(times * steps / T)) * T / steps <= 1e-9
+
+    def grid_points(times):
+        return np.abs(times * steps / T - np.rint(times * steps / T)) * T / steps <= 1e-9
+
+    if times is None:
+        times = _default_sample_times(game, options, grid_points)
+    times = np.atleast_1d(np.asarray(times, dtype=float))
+    on_grid = grid_points(times)
     if times.ndim != 1 or times.size == 0 or np.any(times < 0) or np.any(times > T) or not on_grid.all():
         raise ValueError(
             f"generate_dataset: `times` must be a non-empty vector of points of the solver's "
@@ -788,17 +810,17 @@ class Dataset:
         return all(f in split for split in self.splits.values() for f in STRUCTURE_FIELDS)
 
     def game(self) -> AbstractGame:
-        """The game the dataset was generated for, rebuilt from the manifest's parameters
-        (`nash_jax.games._intersection.intersection_from_params`: parameters, penalty form).
+        """The game the dataset was generated for, rebuilt from the manifest's class and
+        parameters (`nash_jax.games.game_from_metadata`).
 
-        **Raises:** `ValueError` for a game class other than `IntersectionGame`.
+        **Raises:** `ValueError` for a class outside the catalogue or unusable parameters.
         """
-        meta = self.manifest.get("config", {}).get("game", {})
-        if meta.get("class") != "IntersectionGame":
-            raise ValueError(f"Dataset.game: cannot rebuild a {meta.get('class')!r} from its parameters")
-        from ..games._intersection import intersection_from_params
+        from ..games._catalogue import game_from_metadata
 
-        return intersection_from_params(meta["params"])
+        try:
+            return game_from_metadata(self.manifest.get("config", {}).get("game", {}))
+        except ValueError as e:
+            raise ValueError(f"Dataset.game: {e}") from None
 
 
 def load_dataset(

@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._equilibria import Equilibria
-from .._game import AbstractGame
+from .._game import AbstractCollisionGame, AbstractGame
 from .._integrate import pack, unpack
 from .._pmp import equilibrium_controls, pmp_vector_field
 from .._x64 import enable_x64, float64_game
@@ -223,27 +223,40 @@ def _samples(eq, game, times, V):
 
 
 def collisions(game: AbstractGame, states) -> np.ndarray:
-    """Whether each trajectory collides (SPEC.md): at some grid instant at least two
-    players' positions lie in `game.collision_zone()` (closed box `[lo, hi]`); for two
-    players, both `d_1` and `d_2` in the zone at the same instant. A player's position is
-    the first entry of its `game.player_states`.
+    """Whether each trajectory collides: `game.in_collision(x)` at some grid instant. For
+    the intersection game (SPEC.md): at some instant at least two players' positions lie
+    in `game.collision_zone()` (closed box `[lo, hi]`); for two players, both `d_1` and
+    `d_2` in the zone at the same instant.
 
     **Arguments:**
-    - `game`: a game with a `collision_zone()` method (e.g. `nash_jax.intersection()`).
+    - `game`: an `AbstractCollisionGame` (e.g. `nash_jax.intersection()`).
     - `states`: trajectories `(N, K, n)` (or one `(K, n)`), e.g. `Equilibria.states`.
 
     **Returns:** a bool array `(N,)` (or a bool for one trajectory).
 
-    **Raises:** `ValueError` if the game has no collision zone.
+    **Raises:** `ValueError` if the game is not an `AbstractCollisionGame`.
     """
-    if not hasattr(game, "collision_zone"):
-        raise ValueError(f"collisions: {type(game).__name__} has no `collision_zone()`")
-    lo, hi = (float(np.asarray(a)) for a in game.collision_zone())
+    if not isinstance(game, AbstractCollisionGame):
+        raise ValueError(
+            f"collisions: {type(game).__name__} is not an AbstractCollisionGame (no `in_collision`)"
+        )
     states = np.asarray(states, dtype=float)
     single = states.ndim == 2
     if single:
         states = states[None]
-    d = states[..., [ps[0] for ps in game.player_states]]
-    inside = (d >= lo) & (d <= hi)
-    out = np.any(np.sum(inside, axis=-1) >= 2, axis=-1)
+    N, K, n = states.shape
+    if N * K == 0:
+        out = np.zeros(N, dtype=bool)
+    else:
+        enable_x64()
+        rows = states.reshape(N * K, n)
+        size = 1 << max(10, (N * K - 1).bit_length())  # padded: one program per power of 2
+        padded = np.concatenate([rows, np.repeat(rows[:1], size - N * K, axis=0)])
+        flat = np.asarray(_in_collision(float64_game(game), jnp.asarray(padded)))[: N * K]
+        out = np.any(flat.reshape(N, K), axis=-1)
     return bool(out[0]) if single else out
+
+
+@eqx.filter_jit
+def _in_collision(game, xs):
+    return jax.vmap(game.in_collision)(xs)

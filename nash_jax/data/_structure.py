@@ -107,10 +107,12 @@ class CostateStructure:
 
 
 def _constants(game: AbstractGame):
-    if not hasattr(game, "alpha"):
+    from ..games._intersection import IntersectionGame
+
+    if not isinstance(game, IntersectionGame):
         raise ValueError(
-            f"co-state structure: {type(game).__name__} has no `alpha`; the structure is the "
-            "intersection game's (nash_jax.intersection())"
+            f"co-state structure: {type(game).__name__} is not an IntersectionGame; the "
+            "structure is the intersection game's (nash_jax.intersection())"
         )
     return float(np.asarray(game.alpha)), float(np.asarray(game.horizon))
 

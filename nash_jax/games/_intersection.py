@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from .._game import AbstractGame
+from .._game import AbstractCollisionGame
 from .._x64 import enable_x64
 
 
@@ -19,7 +19,7 @@ def _zone_factor(d, theta, gamma, R, L, W):
     )
 
 
-class IntersectionGame(AbstractGame):
+class IntersectionGame(AbstractCollisionGame):
     """Players on roads that cross at one intersection; state `(d_1, v_1, d_2, v_2, ...)`.
 
     Dynamics `d_i' = v_i`, `v_i' = u_i`. Losses `l_i = u_i^2 + phi_i(x)` with a softened
@@ -81,6 +81,12 @@ class IntersectionGame(AbstractGame):
     def collision_zone(self) -> tuple[Float[Array, ""], Float[Array, ""]]:
         """The box `[R/2 - W/2, R/2 + W/2 + L]` each position must be in for a collision."""
         return self.R / 2 - self.W / 2, self.R / 2 + self.W / 2 + self.L
+
+    def in_collision(self, x):
+        """At least two players' positions `d_i` in `collision_zone()` (SPEC.md)."""
+        lo, hi = self.collision_zone()
+        d = x[jnp.asarray([ps[0] for ps in self.player_states])]
+        return jnp.sum((d >= lo) & (d <= hi)) >= 2
 
     def guess_controls(self):
         dtype = self.horizon.dtype

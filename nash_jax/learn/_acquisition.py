@@ -41,6 +41,7 @@ from .._game import AbstractGame
 from .._integrate import RK4, integrate_fixed, rows_times
 from .._pmp import costate_dynamics, equilibrium_controls
 from ._structured_costate import structured_costate
+from ._models import require_intersection
 
 DEFAULT_STEPS = 50
 """RK4 steps on `[t0, T]` of the forward roll-out and the backward co-state integration.
@@ -51,6 +52,7 @@ Against 300 steps, the candidates scored by a trained co-state network rank near
 
 def _own_indices(game: AbstractGame) -> tuple[np.ndarray, np.ndarray]:
     """Indices of each player's own position and speed in the joint state, `(P,)` each."""
+    require_intersection(game, "acquisition")
     own = np.asarray(game.player_states)
     if own.ndim != 2 or own.shape[1] != 2:
         raise ValueError(

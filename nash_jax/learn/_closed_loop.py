@@ -17,7 +17,7 @@ from jaxtyping import Array, Bool, Float
 
 from .._devices import device_mesh, map_over_devices
 from .._game import AbstractGame
-from ._models import AbstractPolicyModel, model_count, stack_models
+from ._models import AbstractPolicyModel, model_count, require_intersection, stack_models
 from ._normalisation import DTYPE
 
 
@@ -108,8 +108,10 @@ def closed_loop(
 
     **Returns:** a `ClosedLoopResult`.
 
-    **Raises:** `ValueError` for bad `x0`, `dt` or `t0`.
+    **Raises:** `ValueError` for bad `x0`, `dt` or `t0`, or a game other than the
+    intersection.
     """
+    require_intersection(game, "closed_loop")
     models = _as_stack(models)
     T = float(np.asarray(game.horizon))
     x0 = np.asarray(x0, dtype=float)

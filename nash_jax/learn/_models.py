@@ -47,14 +47,26 @@ class GameConstants:
     control_span: float
 
 
+def require_intersection(game, caller: str) -> None:
+    """`ValueError` naming `caller` unless `game` is an `IntersectionGame`: the learning
+    layer's networks, closed loop and acquisition are built on that game's structure (its
+    collision zone, its co-state form, its double-integrator dynamics; docs/GAMES.md,
+    "What each layer needs from a game")."""
+    from ..games._intersection import IntersectionGame
+
+    if not isinstance(game, IntersectionGame):
+        raise ValueError(
+            f"{caller}: the learning layer is built on the intersection game's structure "
+            "(collision zone, co-state form, double-integrator dynamics; docs/GAMES.md), got "
+            f"a {type(game).__name__}"
+        )
+
+
 def game_constants(game) -> GameConstants:
     """`GameConstants` of the intersection game (concrete arrays needed)."""
     if isinstance(game, GameConstants):
         return game
-    if not hasattr(game, "alpha") or not hasattr(game, "collision_zone"):
-        raise ValueError(
-            f"policy models: need the intersection game (nash_jax.intersection()), got {type(game).__name__}"
-        )
+    require_intersection(game, "policy models")
     lo, hi = (float(np.asarray(a)) for a in game.collision_zone())
     return GameConstants(
         player_states=tuple(tuple(int(i) for i in ps) for ps in game.player_states),

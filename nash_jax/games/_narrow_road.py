@@ -1,0 +1,168 @@
+"""The two-car narrow-road collision avoidance of Zhang et al.'s value-approximation study
+(the authors' `Narrow_road_collision_avoidance` code, dayanbatuofu/Value_Appro_Game)."""
+
+from typing import ClassVar
+
+import equinox as eqx
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from .._game import AbstractCollisionGame
+from .._x64 import enable_x64
+from . import _cars
+
+
+class NarrowRoadGame(AbstractCollisionGame):
+    """Two cars drive towards each other on a narrow road; state `(x_1, y_1, th_1, v_1,
+    x_2, y_2, th_2, v_2)`, each car's `x` measured along its own direction of travel from
+    its own end of the road (car 2 is at `R - x_2` in car 1's frame), `y` lateral in a
+    common frame; controls `(omega_1, a_1, omega_2, a_2)` (steering rate and
+    acceleration, car `i` owns entries `2i, 2i+1`).
+
+    Unicycle dynamics `x' = v cos th`, `y' = v sin th`, `th' = omega`, `v' = a` in each
+    car's frame. Running losses `l_i = a_i^2 + omega_weight omega_i^2 + beta
+    sigmoid(-gamma (d - threshold))` with the distance between the cars' centres
+    `d = sqrt((R - x_2 - x_1)^2 + (y_2 - y_1)^2)` (both cars pay the same penalty, as in
+    the authors' code); terminal losses `g_i = (y_i - y_target_i)^2 + (v_i - vbar_i)^2 -
+    alpha x_i` (no heading term, unlike the lane change). Every `H_i` is concave quadratic
+    in each own control entry with no cross terms, so the control law is the clipped
+    closed form. Build it with `narrow_road` (this module), which validates the
+    parameters.
+    """
+
+    n_players: int = eqx.field(static=True)
+    state_dim: int = eqx.field(static=True)
+    player_states: tuple[tuple[int, ...], ...] = eqx.field(static=True)
+    horizon: Float[Array, ""]
+    control_lower: Float[Array, " 4"]
+    control_upper: Float[Array, " 4"]
+    beta: Float[Array, ""]
+    gamma: Float[Array, ""]
+    threshold: Float[Array, ""]
+    omega_weight: Float[Array, ""]
+    R: Float[Array, ""]
+    alpha: Float[Array, ""]
+    vbar: Float[Array, " 2"]
+    y_target: Float[Array, " 2"]
+    control_law: ClassVar[str] = "quadratic"
+
+    @property
+    def player_controls(self) -> tuple[tuple[int, ...], ...]:
+        """Car `i` owns `(omega_i, a_i)`: entries `((0, 1), (2, 3))`."""
+        return _cars.CAR_CONTROLS
+
+    def dynamics(self, x, u):
+        return _cars.unicycle_dynamics(x, u)
+
+    def distance(self, x: Float[Array, " 8"]) -> Float[Array, ""]:
+        """The distance between the cars' centres, `sqrt((R - x_2 - x_1)^2 + (y_2-y_1)^2)`."""
+        return _cars.safe_norm(self.R - x[4] - x[0], x[5] - x[1])
+
+    def collision_penalty(self, x: Float[Array, " 8"]) -> Float[Array, ""]:
+        """`beta sigmoid(-gamma (d - threshold))`, paid by both cars."""
+        return _cars.distance_penalty(self.distance(x), self.beta, self.gamma, self.threshold)
+
+    def running_loss(self, x, u):
+        return _cars.car_losses(self, u, self.collision_penalty(x))
+
+    def terminal_loss(self, x):
+        cars = x.reshape(2, 4)
+        return (
+            (cars[:, 1] - self.y_target) ** 2
+            + (cars[:, 3] - self.vbar) ** 2
+            - self.alpha * cars[:, 0]
+        )
+
+    def in_collision(self, x):
+        """The authors' collision test: the cars' centres at most `threshold` apart
+        (`trajectory_with_value_*.py` counts a trajectory as colliding where
+        `d <= 1.5`); a distance test, not overlapping boxes."""
+        return self.distance(x) <= self.threshold
+
+    def guess_controls(self):
+        """Two tiers: the cars steering apart at a few constant rates, either way round
+        (the two ways are different equilibria, of different costs, and the cheaper one
+        depends on the state); then, for the states none of those solved, the authors'
+        constant-acceleration starts without steering (and both cruising)."""
+        return _cars.swerve_guesses(self), _cars.straight_guesses(self)
+
+    def continuation(self):
+        """The same game at the penalty sharpnesses `gamma = 5, 10, 20, ...` below its
+        own (each twice the last), or `()` for `gamma <= 5` (`CONTINUATION_GAMMA`, the
+        authors' value, at which Newton from the guesses converges directly) or a traced
+        `gamma`: a sharper penalty steepens the co-state jumps near `d = threshold`
+        until Newton from constant controls rarely converges, while the equilibria move
+        continuously with `gamma`."""
+        return _cars.sharpness_continuation(self, CONTINUATION_GAMMA, CONTINUATION_RATIO)
+
+    def initial_state_box(self):
+        """The authors' `X0_lb`, `X0_ub`: for both cars `x in [15, 20]`, `y in [34.25,
+        35.75]`, heading within one degree, speed in `[18, 25]`."""
+        deg = jnp.pi / 180
+        lo = jnp.asarray([15.0, 34.25, -deg, 18.0, 15.0, 34.25, -deg, 18.0])
+        hi = jnp.asarray([20.0, 35.75, deg, 25.0, 20.0, 35.75, deg, 25.0])
+        return lo, hi
+
+
+CONTINUATION_GAMMA = 5.0
+"""The penalty sharpness `NarrowRoadGame.continuation` starts from."""
+
+CONTINUATION_RATIO = 2.0
+"""The ratio of consecutive penalty sharpnesses of `NarrowRoadGame.continuation`."""
+
+_DEFAULTS = dict(
+    beta=1e4, gamma=5.0, threshold=1.5, omega_weight=100.0, R=70.0, alpha=1e-6,
+    vbar=18.0, y_target=35.0, T=3.0, omega_min=-1.0, omega_max=1.0, a_min=-5.0,
+    a_max=10.0,
+)  # fmt: skip
+
+_CHECKS = {**_cars.COMMON_CHECKS, "R": (lambda a: a > 0, "> 0")}
+_PER_PLAYER = ("vbar", "y_target", "omega_min", "omega_max", "a_min", "a_max")
+
+
+def narrow_road(**overrides) -> NarrowRoadGame:
+    """The authors' narrow-road game with their values as defaults
+    (`Narrow_road_collision_avoidance/examples/vehicle/problem_def_narrow_road.py`).
+
+    **Arguments:**
+    - `**overrides`: any of `beta` (penalty height, >= 0), `gamma` (penalty sharpness,
+      1/m, >= 0), `threshold` (distance the penalty is centred on, m, >= 0),
+      `omega_weight` (weight of the squared steering rate, > 0), `R` (road length, m,
+      > 0), `alpha` (reward per metre
+      travelled), `vbar` (target terminal speed, m/s, scalar or one per car), `y_target`
+      (target lateral position, m, scalar or one per car), `T` (horizon, s, > 0),
+      `omega_min`, `omega_max` (steering-rate bounds, rad/s), `a_min`, `a_max`
+      (acceleration bounds, m/s^2; each bound a scalar or one per car, lower < upper).
+      Every value must be finite.
+
+    **Returns:** a `NarrowRoadGame`.
+
+    **Raises:** `ValueError` naming the parameter for an unknown or invalid value.
+    """
+    p = _cars.validate("narrow_road", _DEFAULTS, _CHECKS, _PER_PLAYER, overrides)
+    enable_x64()
+    dtype = jnp.float64
+
+    def scalar(name):
+        return jnp.asarray(p[name], dtype=dtype)
+
+    def pair(name):
+        return jnp.broadcast_to(jnp.asarray(p[name], dtype=dtype), (2,))
+
+    lo, hi = _cars.control_bounds(p, dtype)
+    return NarrowRoadGame(
+        n_players=2,
+        state_dim=8,
+        player_states=_cars.CAR_STATES,
+        horizon=scalar("T"),
+        control_lower=lo,
+        control_upper=hi,
+        beta=scalar("beta"),
+        gamma=scalar("gamma"),
+        threshold=scalar("threshold"),
+        omega_weight=scalar("omega_weight"),
+        R=scalar("R"),
+        alpha=scalar("alpha"),
+        vbar=pair("vbar"),
+        y_target=pair("y_target"),
+    )
