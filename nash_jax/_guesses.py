@@ -47,21 +47,23 @@ def constant_control_guess(
     lam_end = terminal_costates(game, x_end)
 
     owner = control_owners(game)
+    scalar = bool(np.array_equal(owner, np.arange(len(owner))))  # one control per player
 
     def costates_at(x):
         b = jax.jacfwd(game.dynamics, argnums=1)(x, u).T  # (m, n): row j = df/du_j
+        if scalar:  # player i's row along its one direction b_i (no Gram solve)
+            dl = jnp.diagonal(jax.jacfwd(game.running_loss, argnums=1)(x, u))  # dl_i/du_i
+            bb = jnp.sum(b * b, axis=1)
+            return lam_end + ((dl - jnp.sum(lam_end * b, axis=1)) / bb)[:, None] * b
         dl = jax.jacfwd(game.running_loss, argnums=1)(x, u)[owner, np.arange(len(owner))]
         rows = []
         for i, own in enumerate(game.player_controls):
             bi, lam = b[np.asarray(own)], lam_end[i]
             mismatch = dl[np.asarray(own)] - bi @ lam  # (m_i,)
-            if len(own) == 1:
-                rows.append(lam + (mismatch / jnp.sum(bi * bi)) * bi[0])
-            else:
-                gram = bi @ bi.T
-                scale = jnp.trace(gram) / len(own)
-                coeff = jnp.linalg.solve(gram + 1e-12 * scale * jnp.eye(len(own)), mismatch)
-                rows.append(lam + coeff @ bi)
+            gram = bi @ bi.T
+            scale = jnp.trace(gram) / len(own)
+            coeff = jnp.linalg.solve(gram + 1e-12 * scale * jnp.eye(len(own)), mismatch)
+            rows.append(lam + coeff @ bi)
         return jnp.stack(rows)
 
     lams = jax.vmap(costates_at)(xs)

@@ -59,9 +59,13 @@ def _own_hamiltonian_derivatives(game, x, costates, u):
     """
     owner = control_owners(game)
     entries = np.arange(len(owner))
+    scalar = bool(np.array_equal(owner, entries))  # one scalar control per player
 
     def first(v):
-        return jax.jacfwd(lambda w: hamiltonians(game, x, costates, w))(v)[owner, entries]
+        jac = jax.jacfwd(lambda w: hamiltonians(game, x, costates, w))(v)  # (P, m)
+        # the diagonal where each player owns the entry of its index (the program XLA
+        # compiled before vector controls existed), else the owners' rows
+        return jnp.diagonal(jac) if scalar else jac[owner, entries]
 
     if game.control_law == "quadratic":
         return jax.jvp(first, (u,), (jnp.ones_like(u),))
