@@ -11,6 +11,18 @@ P1, P2, P3 = (17.0, 21.0), (18.0, 20.0), (16.0, 23.0)
 STATES = np.array([[*P1, *P2, *P3], [*P2, *P3, *P1]])
 
 
+@pytest.fixture(scope="module", autouse=True)
+def one_device():
+    """Solve this module's games on one device. XLA:CPU (jaxlib 0.10.2) segfaults or hangs
+    compiling `solve`'s dense-output program of the 3-player game split over two CPU
+    devices, after the rest of the suite has run in the process (twice in fresh-clone CI)
+    and at 256 states in a fresh process (docs/BENCHMARKS.md, "The 3-player intersection
+    hangs"); on one device the same program compiles and runs."""
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(nash_jax._solve, "device_mesh", lambda: None)
+        yield
+
+
 @pytest.fixture(scope="module")
 def eq():
     return nash_jax.solve(nash_jax.intersection(n_players=3), STATES)

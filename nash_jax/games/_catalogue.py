@@ -80,7 +80,7 @@ def game_from_metadata(meta: dict[str, Any]) -> AbstractGame:
     name, params = meta.get("class"), meta["params"]
     if name == "IntersectionGame":
         return intersection_from_params(params)
-    cls = GAME_CLASSES.get(name)
+    cls = GAME_CLASSES.get(name) if isinstance(name, str) else None
     if cls is None:
         raise ValueError(
             f"cannot rebuild a game of class {name!r}: only the catalogue's classes "
