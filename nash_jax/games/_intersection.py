@@ -102,7 +102,7 @@ class IntersectionGame(AbstractCollisionGame):
             return first, rest
         # Everyone cruises, or one player brakes while the others speed up; then one
         # player goes first while the others brake, for each player. (On the three-player
-        # states of tests/test_three_players.py the second family converged on none of
+        # states of tests/test_3_players.py the second family converged on none of
         # them, the first on all.)
         P = self.n_players
         first = jnp.stack(

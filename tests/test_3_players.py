@@ -15,7 +15,8 @@ STATES = np.array([[*P1, *P2, *P3], [*P2, *P3, *P1]])
 def one_device():
     """Solve this module's games on one device. XLA:CPU (jaxlib 0.10.2) segfaults or hangs
     compiling `solve`'s dense-output program of the 3-player game split over two CPU
-    devices, after the rest of the suite has run in the process (twice in fresh-clone CI)
+    devices, after the rest of the suite has run in the process (in fresh-clone CI; the
+    module is named to run first)
     and at 256 states in a fresh process (docs/BENCHMARKS.md, "The 3-player intersection
     hangs"); on one device the same program compiles and runs."""
     with pytest.MonkeyPatch.context() as patch:
