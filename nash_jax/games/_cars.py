@@ -8,6 +8,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from .._x64 import enable_x64
+
 CAR_STATES = ((0, 1, 2, 3), (4, 5, 6, 7))
 """The state entries of each car: `(x, y, heading, speed)`, position first."""
 
@@ -164,3 +166,18 @@ COMMON_CHECKS = {
     "T": (lambda a: a > 0, "> 0"),
 }
 """Checks shared by both car games' constructors: `(ok, accepted range)` per parameter."""
+
+
+def build(cls, caller: str, defaults, checks, per_player, overrides, scalars: tuple[str, ...]):
+    """A two-car game `cls` from its validated parameters (`validate`): float64 arrays,
+    the horizon `T`, the control bounds, the `scalars` named, `vbar` and `y_target` per car."""
+    p = validate(caller, defaults, checks, per_player, overrides)
+    enable_x64()
+    dtype = jnp.float64
+    lo, hi = control_bounds(p, dtype)
+    pairs = {name: jnp.broadcast_to(jnp.asarray(p[name], dtype=dtype), (2,)) for name in ("vbar", "y_target")}
+    return cls(
+        n_players=2, state_dim=8, player_states=CAR_STATES, horizon=jnp.asarray(p["T"], dtype=dtype),
+        control_lower=lo, control_upper=hi,
+        **{name: jnp.asarray(p[name], dtype=dtype) for name in scalars}, **pairs,
+    )  # fmt: skip

@@ -8,7 +8,6 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from .._game import AbstractCollisionGame
-from .._x64 import enable_x64
 from . import _cars
 
 
@@ -139,30 +138,4 @@ def narrow_road(**overrides) -> NarrowRoadGame:
 
     **Raises:** `ValueError` naming the parameter for an unknown or invalid value.
     """
-    p = _cars.validate("narrow_road", _DEFAULTS, _CHECKS, _PER_PLAYER, overrides)
-    enable_x64()
-    dtype = jnp.float64
-
-    def scalar(name):
-        return jnp.asarray(p[name], dtype=dtype)
-
-    def pair(name):
-        return jnp.broadcast_to(jnp.asarray(p[name], dtype=dtype), (2,))
-
-    lo, hi = _cars.control_bounds(p, dtype)
-    return NarrowRoadGame(
-        n_players=2,
-        state_dim=8,
-        player_states=_cars.CAR_STATES,
-        horizon=scalar("T"),
-        control_lower=lo,
-        control_upper=hi,
-        beta=scalar("beta"),
-        gamma=scalar("gamma"),
-        threshold=scalar("threshold"),
-        omega_weight=scalar("omega_weight"),
-        R=scalar("R"),
-        alpha=scalar("alpha"),
-        vbar=pair("vbar"),
-        y_target=pair("y_target"),
-    )
+    return _cars.build(NarrowRoadGame, "narrow_road", _DEFAULTS, _CHECKS, _PER_PLAYER, overrides, ("beta", "gamma", "threshold", "omega_weight", "R", "alpha"))
