@@ -10,7 +10,7 @@ What it measures, all in one run on one machine:
 2. nash_jax: `nash_jax.solve` twice on the same `N` states. The first call compiles and
    runs; the second reuses the compiled programs. `states/s = N / t_second`; compile time
    = `t_first - t_second`. Success rate = fraction of states with a converged guess.
-3. scipy (`nash_jax._scipy_reference.solve_states`, `solve_bvp`, tol 1e-3 as in the paper)
+3. scipy (`nash_jax._reference._intersection.solve_states`, `solve_bvp`, tol 1e-3 as in the paper)
    on the first `--scipy-n` of the same states with the same guesses and
    `--scipy-processes` worker processes (wall time includes starting the pool).
 4. With `--scipy-rich`, scipy again on the subsample from the 12 `RICH_GUESSES`: the
@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 
 import nash_jax  # first: it sets up the CPU backend before JAX starts it
-from nash_jax import _scipy_reference as ref
+from nash_jax._reference import _intersection as ref
 
 import jax  # noqa: E402  (after nash_jax on purpose)
 import _results  # noqa: E402  (benchmarks/_results.py)

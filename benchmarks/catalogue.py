@@ -11,7 +11,7 @@ default box (`--n-large` for the games named by `--large`), `SolverOptions()`, t
 - `solve`: converged %, confident %, mean distinct equilibria, colliding % (collision games),
   the largest `discretisation_error`, the wall time of a first call on all `--n` states
   (compilation included) and of a second, identical one (states/s: compiled programs);
-- scipy (`nash_jax._scipy_game_reference.solve_bvp_games`, tol 1e-6) on the first
+- scipy (`nash_jax._reference._generic.solve_bvp_games`, tol 1e-6) on the first
   `--scipy-n` states, from every row of the game's guess tiers and `--extra-guesses`
   Latin-hypercube constant controls of the control box: converged %, and the share of those
   states on which `solve`'s `V_1 + ... + V_P` is as good as scipy's lowest (within 0.1 % or
@@ -32,7 +32,7 @@ import numpy as np
 import nash_jax  # first: it sets up the CPU backend before JAX starts it
 from nash_jax import games
 from nash_jax._game import AbstractCollisionGame
-from nash_jax._scipy_game_reference import solve_bvp_games
+from nash_jax._reference._generic import solve_bvp_games
 from nash_jax.data import collisions
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))

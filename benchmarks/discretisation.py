@@ -11,7 +11,7 @@ state), `--n` Latin-hypercube states of its box solved with `solve`'s defaults a
 is the reference. Per grid: the median and largest `discretisation_error`, the median and
 largest actual relative change of `V_1 + V_2` against the reference on the states where
 both find the same equilibrium (the sums within 2 % of each other), how many states the
-estimate flags (above `nash_jax._solve.DISCRETISATION_RTOL`), and on how many states the
+estimate flags (above `nash_jax._solver._solve.DISCRETISATION_RTOL`), and on how many states the
 lowest sum found is a different equilibrium than on the reference grid (a change above 2 %).
 """
 
@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 import nash_jax  # first: it sets up the CPU backend before JAX starts it
-from nash_jax._solve import DISCRETISATION_RTOL
+from nash_jax._solver._solve import DISCRETISATION_RTOL
 
 import _results  # noqa: E402  (benchmarks/_results.py)
 import _variants  # noqa: E402

@@ -42,7 +42,7 @@ import numpy as np
 
 import nash_jax  # first: it sets up the CPU backend before JAX starts it
 from nash_jax import differentiable_equilibria, value_gradients
-from nash_jax._differentiable import _GridSolution
+from nash_jax._autodiff._differentiable import _GridSolution
 
 import equinox as eqx  # noqa: E402
 import jax  # noqa: E402

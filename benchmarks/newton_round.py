@@ -30,9 +30,9 @@ import jax.numpy as jnp
 import numpy as np
 
 import nash_jax  # first: it sets up the CPU backend before JAX starts it
-from nash_jax._solve import SolverOptions, _initial_unknowns, _newton_round
+from nash_jax._solver._solve import SolverOptions, _initial_unknowns, _newton_round
 from nash_jax._x64 import float64_game
-from nash_jax._shooting import ShootingUnknowns
+from nash_jax._solver._shooting import ShootingUnknowns
 
 import _results  # noqa: E402  (benchmarks/_results.py)
 from _timing import timed  # noqa: E402  (benchmarks/_timing.py)

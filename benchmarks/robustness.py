@@ -40,7 +40,7 @@ from typing import Any
 import numpy as np
 
 import nash_jax  # first: it sets up the CPU backend before JAX starts it
-from nash_jax import _scipy_reference as ref
+from nash_jax._reference import _intersection as ref
 
 import _results  # noqa: E402  (benchmarks/_results.py)
 import _variants  # noqa: E402

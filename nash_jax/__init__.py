@@ -24,17 +24,17 @@ Compilation cache: importing nash_jax leaves JAX's persistent compilation cache 
 `off`).
 """
 
-from ._cpu_backend import disable_ynn_fusion as _disable_ynn_fusion
-from ._cpu_backend import split_cpu_into_devices as _split_cpu_into_devices
+from ._solver._cpu_backend import disable_ynn_fusion as _disable_ynn_fusion
+from ._solver._cpu_backend import split_cpu_into_devices as _split_cpu_into_devices
 
 _disable_ynn_fusion()
 _split_cpu_into_devices()
 
-from ._compilation_cache import enable_compilation_cache as enable_compilation_cache
+from ._solver._compilation_cache import enable_compilation_cache as enable_compilation_cache
 from ._equilibria import Equilibria as Equilibria, GuessStatus as GuessStatus
 from ._game import AbstractCollisionGame as AbstractCollisionGame, AbstractGame as AbstractGame
-from ._guesses import constant_control_guess as constant_control_guess
-from ._integrate import RK4 as RK4
+from ._solver._guesses import constant_control_guess as constant_control_guess
+from ._solver._integrate import RK4 as RK4
 from ._pmp import (
     active_components as active_components,
     costate_dynamics as costate_dynamics,
@@ -44,20 +44,21 @@ from ._pmp import (
     pmp_vector_field as pmp_vector_field,
     terminal_costates as terminal_costates,
 )
-from ._differentiable import (
+from ._autodiff._differentiable import (
     DifferentiableEquilibrium as DifferentiableEquilibrium,
     ValueGradients as ValueGradients,
     differentiable_equilibria as differentiable_equilibria,
     differentiable_equilibrium as differentiable_equilibrium,
     value_gradients as value_gradients,
 )
-from ._inverse import GameFit as GameFit, fit_game as fit_game
-from ._shooting import (
+from ._autodiff._inverse import GameFit as GameFit, fit_game as fit_game
+from ._solver._newton import ShootingNewton as ShootingNewton
+from ._solver._shooting import (
     MultipleShooting as MultipleShooting,
-    ShootingNewton as ShootingNewton,
+    ShootingLinearisation as ShootingLinearisation,
     ShootingUnknowns as ShootingUnknowns,
 )
-from ._solve import SolverOptions as SolverOptions, solve as solve
+from ._solver._solve import SolverOptions as SolverOptions, solve as solve
 from .games._intersection import (
     IntersectionGame as IntersectionGame,
     intersection as intersection,

@@ -48,7 +48,7 @@ class Equilibria(eqx.Module):
     - `guess (N,)`: index of the winning start (of the lowest residual where none
       converged).
     - `distinct (N,)`: how many distinct equilibria (`V_1 + ... + V_P` apart by more than
-      `nash_jax._solve.DISTINCT_RTOL`) the converged starts found.
+      `nash_jax._solver._solve.DISTINCT_RTOL`) the converged starts found.
     - `confident (N,)`: converged, and the winning equilibrium was reached from at least
       two starts. `False` where a single start found it: another start might have found
       a lower one, so such a state deserves a second look (more guesses, or a batch with

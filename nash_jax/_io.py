@@ -206,7 +206,7 @@ def _search_fields(arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     start was a guess, a failed one that ran is reported out of iterations (older files
     did not say whether it diverged or stalled)."""
     from ._equilibria import GuessStatus
-    from ._solve import search_diagnostics
+    from ._solver._solve import search_diagnostics
 
     ok = np.asarray(arrays["guess_converged"], dtype=bool)
     ran = np.asarray(arrays["guess_iterations"]) > 0

@@ -4,24 +4,11 @@ import numpy as np
 import pytest
 
 import nash_jax
-from nash_jax import _scipy_reference as sr
+from nash_jax._reference import _intersection as sr
 
 # Two states that are a cyclic relabelling of each other: players (1, 2, 3) -> (2, 3, 1).
 P1, P2, P3 = (17.0, 21.0), (18.0, 20.0), (16.0, 23.0)
 STATES = np.array([[*P1, *P2, *P3], [*P2, *P3, *P1]])
-
-
-@pytest.fixture(scope="module", autouse=True)
-def one_device():
-    """Solve this module's games on one device. XLA:CPU (jaxlib 0.10.2) segfaults or hangs
-    compiling `solve`'s dense-output program of the 3-player game split over two CPU
-    devices, after the rest of the suite has run in the process (in fresh-clone CI; the
-    module is named to run first)
-    and at 256 states in a fresh process (docs/BENCHMARKS.md, "The 3-player intersection
-    hangs"); on one device the same program compiles and runs."""
-    with pytest.MonkeyPatch.context() as patch:
-        patch.setattr(nash_jax._solve, "device_mesh", lambda: None)
-        yield
 
 
 @pytest.fixture(scope="module")
@@ -46,7 +33,7 @@ def test_relabelling_the_players_relabels_the_values(eq) -> None:
 
 def test_three_player_no_interaction_limit_is_the_lq_solution() -> None:
     """With the box far away (R = 1000) every player solves its own LQ problem: each value
-    matches the closed form of `_scipy_reference.lq_closed_form` (per player pair)."""
+    matches the closed form of `nash_jax._reference._intersection.lq_closed_form` (per player pair)."""
     far = nash_jax.intersection(n_players=3, R=1000.0)
     eq = nash_jax.solve(far, STATES[:1])
     assert eq.converged.all()

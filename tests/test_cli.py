@@ -246,7 +246,7 @@ def test_plot_dataset_draws_figure_2_and_caches_the_slices(dataset, tmp_path, mo
     """`nash-jax plot --dataset DIR --out OUT`: the six panels and the combined figure
     from the dataset (slices solved by a stand-in for `nash_jax.solve`), and the second
     run reads the slices from the cache."""
-    from nash_jax import _figures
+    from nash_jax.paper import _figures
 
     solved = []
     monkeypatch.setattr(_figures, "solve", lambda game, x0, t0, **kw: solved.append(len(x0)) or _fake_figure_solve(game, x0, t0))

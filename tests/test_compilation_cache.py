@@ -10,7 +10,7 @@ import sys
 from pathlib import Path
 
 import nash_jax
-from nash_jax import _compilation_cache
+from nash_jax._solver import _compilation_cache
 
 SCRIPT = """
 import sys
@@ -47,9 +47,13 @@ def test_default_directory_and_import_leave_jax_alone(tmp_path, monkeypatch) -> 
         monkeypatch.setenv(_compilation_cache.ENV, off)
         assert _compilation_cache.default_cache_dir() is None
         assert nash_jax.enable_compilation_cache() is None
-    import jax
-
-    assert jax.config.jax_compilation_cache_dir is None  # importing nash_jax set nothing
+    # importing nash_jax sets nothing (in a fresh process: the tests' own cache is on here)
+    done = subprocess.run(
+        [sys.executable, "-c", "import nash_jax, jax; print(jax.config.jax_compilation_cache_dir)"],
+        env={k: v for k, v in os.environ.items() if k != _compilation_cache.ENV},
+        capture_output=True, text=True, timeout=300, check=True,
+    )  # fmt: skip
+    assert done.stdout.strip() == "None"
 
 
 def test_an_uncreatable_directory_warns_and_compiles_without_cache(tmp_path) -> None:

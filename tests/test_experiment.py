@@ -1,4 +1,4 @@
-"""The collision-vs-data experiment (nash_jax._experiment) on a tiny dataset: every unit
+"""The collision-vs-data experiment (nash_jax.paper._experiment) on a tiny dataset: every unit
 and the report are written, the active learners grow by Alg. 1 within their budget, and
 a run killed mid-way resumes to exactly the records of an uninterrupted run."""
 
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import nash_jax
-from nash_jax import _experiment as E
+from nash_jax.paper import _experiment as E
 from nash_jax.data import SplitSpec, generate_dataset
 from nash_jax.learn import _active
 

@@ -1,4 +1,4 @@
-"""The paper's Fig. 2 from a dataset (`nash_jax._figures`).
+"""The paper's Fig. 2 from a dataset (`nash_jax.paper._figures`).
 
 `nash_jax.solve` is replaced by `fake_solve`, which returns synthetic equilibria with a
 known co-state structure in milliseconds: player `i` yields (`q_i = 100`) when it is
@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 import nash_jax
-from nash_jax import _figures
+from nash_jax.paper import _figures
 from nash_jax._io import game_metadata, options_metadata
 from nash_jax.data import Dataset, FORMAT, reconstruct_costate
 
@@ -65,7 +65,7 @@ def fake_solve(game, x0, t0=0.0, **kwargs):
 
 @pytest.fixture
 def calls(monkeypatch):
-    """Count the (fake) solves of `nash_jax._figures`."""
+    """Count the (fake) solves of `nash_jax.paper._figures`."""
     made = []
 
     def counted(game, x0, t0=0.0, **kwargs):

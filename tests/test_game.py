@@ -79,7 +79,7 @@ def test_default_guesses_and_state_box_equal_spec() -> None:
     """The guesses are SPEC's seven constant accelerations (each exactly once, over all
     tiers; the game puts the two "one player goes first" guesses (5,-5), (-5,5) in the
     first tier) and X0 = [15,20] x [18,25] per player."""
-    from nash_jax._scipy_reference import DEFAULT_GUESSES_7
+    from nash_jax._reference._intersection import DEFAULT_GUESSES_7
 
     g = nash_jax.intersection()
     tiers = _tiers(g.guess_controls())

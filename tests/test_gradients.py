@@ -25,7 +25,7 @@ import numpy as np
 import pytest
 
 import nash_jax
-from nash_jax import _inverse
+from nash_jax._autodiff import _inverse
 from nash_jax import differentiable_equilibrium, value_gradients
 
 # (d1, v1, d2, v2): a gentle interaction (player 1 yields a little), player 2 brakes hard

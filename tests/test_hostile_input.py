@@ -164,7 +164,7 @@ def test_solve_under_a_jax_transformation_names_the_differentiable_api(game) -> 
 def test_unwritable_outputs_are_refused_before_any_work(command, eq_file, tmp_path, monkeypatch, capsys) -> None:
     """`blocked` is a file, so nothing can be created under it (a test that holds also
     for root, whom permission bits do not stop)."""
-    from nash_jax import _plot
+    from nash_jax.paper import _plot
     from nash_jax.data import _dataset
 
     def work(*a, **k):

@@ -118,7 +118,8 @@ def test_a_killed_train_resumes_to_the_same_models(trained, patched, tmp_path, m
     """`nash-jax train` killed after its second chunk, then rerun: it resumes from the
     saved state and writes the models and curves of the uninterrupted run (the
     `trained` fixture: the same arguments, one chunk per 5 epochs here, the same 30)."""
-    from nash_jax.learn import _cli as learn_cli, _train
+    from nash_jax.cli import _learn as learn_cli
+    from nash_jax.learn import _train
 
     uninterrupted = tmp_path / "a"
     argv = ["train", "--data", str(patched), *TRAIN, "--chunk-epochs", "5"]

@@ -11,7 +11,7 @@ import pytest
 
 import nash_jax
 from nash_jax._game import check_game
-from nash_jax._scipy_game_reference import solve_bvp_game
+from nash_jax._reference._generic import solve_bvp_game
 from nash_jax.games._linear_quadratic import (
     DEFAULT_CONTROL_BOUND,
     LinearQuadraticGame,

@@ -1,5 +1,5 @@
 """The autodiff-derived Pontryagin conditions (`nash_jax._pmp`) of the intersection game,
-against SPEC.md's hand rules and the numpy/scipy oracle `nash_jax._scipy_reference`."""
+against SPEC.md's hand rules and the numpy/scipy oracle `nash_jax._reference._intersection`."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import nash_jax
-from nash_jax import _scipy_reference as sr
+from nash_jax._reference import _intersection as sr
 
 THETA = (5.0, 1.0)  # asymmetric, so a swapped player index would show
 
@@ -43,7 +43,7 @@ def _random_bvp_states(key: jax.Array, m: int) -> np.ndarray:
 
 
 def _split(y):
-    """(12,) -> x (4,), costates (2, 4) with row i = lambda_i (the layout of `_scipy_reference`)."""
+    """(12,) -> x (4,), costates (2, 4) with row i = lambda_i (the layout of `nash_jax._reference._intersection`)."""
     y = jnp.asarray(y)
     return y[:4], y[4:].reshape(2, 4)
 
@@ -270,7 +270,7 @@ def test_segment_jacobian_by_variational_equation_is_the_flows_jacobian(
     start in, and pass through, the collision zone (where the penalty's Hessian moves the
     co-states) and with the controls on and off their bounds; also with the field's
     Jacobian taken from its sparsity pattern (compressed tangents, what `solve` uses)."""
-    from nash_jax._integrate import segment_flow, segment_flow_and_jacobian
+    from nash_jax._solver._integrate import segment_flow, segment_flow_and_jacobian
 
     act = nash_jax.active_components(game) if active == "detected" else None
     pattern = nash_jax.jacobian_sparsity(game, act) if sparse else None
@@ -300,7 +300,7 @@ def test_jacobian_sparsity_is_spec_hand_rules_and_colours_apart(game) -> None:
     `lambda_i[d_i]' = dphi_i/dd_i (d1, d2)`, `lambda_i[v_i]' = -lambda_i[d_i]` (SPEC.md);
     the column colouring puts no two columns of one row in one colour, here 2 colours
     (tangents) instead of 8."""
-    from nash_jax._integrate import _column_colouring
+    from nash_jax._solver._integrate import _column_colouring
 
     act = nash_jax.active_components(game)
     pattern = nash_jax.jacobian_sparsity(game, act)

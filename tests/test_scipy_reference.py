@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from nash_jax._scipy_reference import (
+from nash_jax._reference._intersection import (
     IntersectionParams,
     bc_jac,
     bc_residual,

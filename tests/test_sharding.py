@@ -17,9 +17,9 @@ import numpy as np
 import pytest
 
 import nash_jax  # noqa: F401  (sets up the CPU devices before anything starts JAX)
-from nash_jax import _solve
-from nash_jax._cpu_backend import cpu_device_count
-from nash_jax._devices import device_mesh, map_over_devices
+from nash_jax._solver import _solve
+from nash_jax._solver._cpu_backend import cpu_device_count
+from nash_jax._solver._devices import device_mesh, map_over_devices
 from nash_jax.data import shard_owner
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -32,8 +32,8 @@ SCRIPT = """
 import json, sys
 import jax, numpy as np
 import nash_jax
-from nash_jax import _solve
-from nash_jax._devices import device_mesh
+from nash_jax._solver import _solve
+from nash_jax._solver._devices import device_mesh
 
 devices = []
 real = _solve._newton_round

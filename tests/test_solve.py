@@ -1,6 +1,6 @@
 """`nash_jax.solve` on the intersection game: bookkeeping, the Pontryagin conditions of the
 returned solutions re-checked independently, symmetry, time consistency, the no-interaction
-limit against the closed form, agreement with scipy's `solve_bvp` (`_scipy_reference`),
+limit against the closed form, agreement with scipy's `solve_bvp` (`nash_jax._reference._intersection`),
 shapes/batching, and input validation.
 
 Cost control: every distinct (lane batch, number of guesses, options) compiles a set of
@@ -33,7 +33,7 @@ import pytest
 from scipy.integrate import solve_ivp
 
 import nash_jax
-from nash_jax import _scipy_reference as sr
+from nash_jax._reference import _intersection as sr
 
 OPTIONS = nash_jax.SolverOptions()  # the defaults, shared so programs are reused
 TOL = OPTIONS.tol
@@ -123,7 +123,7 @@ def restart(game, eq):
 @pytest.fixture(scope="module")
 def reintegrated(eq):
     """Each output step re-integrated by the oracle: from every grid point y_k, the PMP
-    system `_scipy_reference.fun` with the running losses appended, over one step, with
+    system `nash_jax._reference._intersection.fun` with the running losses appended, over one step, with
     DOP853 (rtol 1e-12). Per state: the step costs int_{t_k}^{t_k+1} l_i dt, (2, K-1)."""
     out = {}
     for n in range(len(STATES)):
@@ -259,7 +259,7 @@ def test_the_default_grid_resolves_the_default_game(eq) -> None:
     """`discretisation_error` (the values' change when the returned solution is
     integrated with half the RK4 step) is finite and below `DISCRETISATION_RTOL` on the
     paper's game; NaN where a state did not converge."""
-    from nash_jax._solve import DISCRETISATION_RTOL
+    from nash_jax._solver._solve import DISCRETISATION_RTOL
 
     assert np.all(np.isfinite(eq.discretisation_error))
     assert np.all((eq.discretisation_error >= 0) & (eq.discretisation_error < DISCRETISATION_RTOL))
@@ -427,7 +427,7 @@ def test_nearest_states_share_t0_and_exclude_themselves() -> None:
     """`_nearest_states`: the k nearest other states by range-scaled distance among those
     with the same t0; -1 where a t0 group has fewer; repeated states still exclude
     themselves."""
-    from nash_jax._solve import _nearest_states
+    from nash_jax._solver._solve import _nearest_states
 
     x0 = np.array([[0.0, 0.0], [1.0, 0.0], [3.0, 0.0], [0.0, 0.0], [0.5, 10.0]])
     t0 = np.array([0.0, 0.0, 0.0, 0.0, 1.0])
@@ -443,7 +443,7 @@ def test_a_state_whose_guesses_fail_is_solved_from_its_neighbour(monkeypatch) ->
     """Warm starts from neighbours: in the R = 1000 game, two nearby states whose cold
     starts are made to diverge (NaN unknowns) are solved from a third state's equilibrium,
     with `guess_source` naming it; that is the equilibrium the undisturbed search finds."""
-    from nash_jax import _solve
+    from nash_jax._solver import _solve
 
     far_game = nash_jax.intersection(R=1000.0)
     x0 = np.stack([STATES[2], STATES[2] + 0.1, STATES[2] - 0.1])
@@ -493,7 +493,7 @@ def test_a_sharp_penalty_is_reached_by_continuation() -> None:
     # the 10-step grid does not resolve a penalty 1/40 m wide, and says so: its estimate
     # is the size of the values' change on a grid four times finer, whose own estimate
     # is below the threshold
-    from nash_jax._solve import DISCRETISATION_RTOL
+    from nash_jax._solver._solve import DISCRETISATION_RTOL
 
     assert np.all(eq.discretisation_error > DISCRETISATION_RTOL)
     fine = dataclasses.replace(OPTIONS, steps_per_segment=40, search_steps_per_segment=20)
@@ -550,7 +550,7 @@ def test_rounds_run_only_the_live_lanes_and_lose_no_lane(monkeypatch, slots) -> 
     `min(need, max_iterations)` iterations and gets its own result back (none lost or
     duplicated); the live lanes are the first `live` slots, every one a distinct lane, and
     `live` is all slots while lanes are pending, then the lanes left."""
-    from nash_jax import _solve
+    from nash_jax._solver import _solve
 
     rng = np.random.default_rng(3)
     total, max_it, per_round = 150, 40, 5
@@ -604,7 +604,7 @@ def test_stalled_lanes_stop_once_another_guess_of_their_state_converged(monkeypa
     10-fold over the last 10 iterations stops at that round's end once its sibling has
     converged, and only then; a state's two lanes enter the batch together (so the result
     does not depend on `slots`); with one slot they cannot, and the rule is off."""
-    from nash_jax import _solve
+    from nash_jax._solver import _solve
 
     need = np.array([7, 7, 40, 12, 100, 3, 23])  # 100: never
     rate = np.array([1.0, 100.0, 1.0, 2.0, 1.0, 3.0, 1.0])
@@ -828,7 +828,7 @@ def test_new_parameters_and_states_reuse_the_compiled_programs() -> None:
     (and other states of the same count) compiles nothing new (trace counts of every
     compiled piece of `solve` are unchanged)."""
     import equinox as eqx
-    from nash_jax import _solve
+    from nash_jax._solver import _solve
 
     pieces = [_solve._initial_unknowns, _solve._newton_round, _solve._evaluate, _solve._dense]
     x0 = np.array([[17.0, 21.0, 18.0, 20.0], [16.0, 24.0, 19.0, 19.0]])

@@ -42,7 +42,7 @@ from .._equilibria import Equilibria
 from .._game import AbstractCollisionGame, AbstractGame
 from .._io import atomic_write as _atomic_write, game_metadata, options_metadata
 from .._sampling import latin_hypercube
-from .._solve import SolverOptions, solve
+from .._solver._solve import SolverOptions, solve
 from ..games._intersection import IntersectionGame
 from ._grid import _samples, collisions, cost_to_go, default_times
 from ._structure import AMPLITUDE_TOL, TIME_TOL, fit_costate_structure, interaction_type

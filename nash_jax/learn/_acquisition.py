@@ -38,7 +38,7 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from .._game import AbstractGame
-from .._integrate import RK4, integrate_fixed, rows_times
+from .._solver._integrate import RK4, integrate_fixed, rows_times
 from .._pmp import costate_dynamics, equilibrium_controls
 from ._structured_costate import structured_costate
 from ._models import require_intersection

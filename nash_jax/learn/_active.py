@@ -27,7 +27,7 @@ import jax
 import numpy as np
 
 from .._game import AbstractGame
-from .._solve import SolverOptions, solve
+from .._solver._solve import SolverOptions, solve
 from ..data._grid import cost_to_go
 from ..data._structure import fit_costate_structure, trajectory_structure
 from ._acquisition import DEFAULT_STEPS, acquisition_scores_many

@@ -11,9 +11,9 @@ import optax
 from jaxtyping import Array, ArrayLike, Float
 
 from ._differentiable import DifferentiableEquilibrium, differentiable_equilibrium
-from ._game import AbstractGame
-from ._solve import SolverOptions, solve
-from ._x64 import enable_x64, float64_game
+from .._game import AbstractGame
+from .._solver._solve import SolverOptions, solve
+from .._x64 import enable_x64, float64_game
 
 
 class GameFit(eqx.Module):

@@ -34,16 +34,15 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from ._solve import SolverOptions
-from ._io import atomic_write as _atomic_write
-from .data._dataset import load_dataset
-from .data._structure import trajectory_structure
-from .learn import _active
-from .learn._checkpoint import load_models, save_models
-from .learn._closed_loop import closed_loop, costate_error
-from .learn._models import make_models
-from .learn._samples import stack_sets, training_set
-from .learn._train import TrainOptions, train_many
+from .._io import atomic_write as _atomic_write
+from ..data._dataset import load_dataset
+from ..data._structure import trajectory_structure
+from ..learn import _active
+from ..learn._checkpoint import load_models, save_models
+from ..learn._closed_loop import closed_loop, costate_error
+from ..learn._models import make_models
+from ..learn._samples import stack_sets, training_set
+from ..learn._train import TrainOptions, train_many
 
 METHODS = ("value", "static", "active")
 """`value`: value network; `static`: co-state network on Latin-hypercube data; `active`:

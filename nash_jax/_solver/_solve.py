@@ -11,14 +11,13 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from jaxtyping import ArrayLike, Float
 
 from ._devices import DEVICE_AXIS, device_mesh, map_device_blocks, map_over_devices
-from ._equilibria import Equilibria, GuessStatus
-from ._game import AbstractGame, check_game
+from .._equilibria import Equilibria, GuessStatus
+from .._game import AbstractGame, check_game
 from ._guesses import constant_control_guess
-from ._integrate import segment_trajectory, unpack
-from ._pmp import active_components, equilibrium_controls, jacobian_sparsity
-from ._batched_newton import map_packed, newton_block
-from ._shooting import MultipleShooting, ShootingNewton, ShootingUnknowns
-from ._x64 import enable_x64, float64_game
+from .._pmp import active_components, jacobian_sparsity
+from ._newton import ShootingNewton, map_packed, newton_block, newton_steps
+from ._shooting import MultipleShooting, ShootingUnknowns
+from .._x64 import enable_x64, float64_game
 
 
 class SolverOptions(eqx.Module):
@@ -229,34 +228,6 @@ def _newton_round(
     return map_device_blocks(mesh, block, x0, t0, y, budget, live)
 
 
-def _trajectory(shooting: MultipleShooting, y: ShootingUnknowns, x0, t0, save_steps):
-    zs0 = shooting.node_states(y, x0)
-    h = shooting.segment_duration(t0)
-    zs, costs = jax.vmap(
-        lambda z: segment_trajectory(
-            shooting.game, z, h, shooting.steps_per_segment, save_steps, shooting.active
-        )
-    )(zs0)
-    defects = zs[:-1, -1] - zs0[1:]
-    terminal = shooting.terminal_residual(zs[-1, -1])
-    residual = jnp.maximum(jnp.max(jnp.abs(defects)), jnp.max(jnp.abs(terminal)))
-    residual = jnp.where(jnp.isfinite(residual), residual, jnp.inf)
-    x_end = zs[-1, -1, : shooting.game.state_dim]
-    values = jnp.sum(costs, axis=0) + shooting.game.terminal_loss(x_end)
-    return zs, values, residual
-
-
-def _plain_newton(shooting: MultipleShooting, y: ShootingUnknowns, x0, t0, iterations):
-    """`iterations` full Newton steps on one lane's shooting system (no step control:
-    for a start close to the root)."""
-
-    def step(_, y):
-        dy, _, _ = shooting.newton_correction(y, (x0, t0))
-        return jax.tree.map(lambda a, b: a + b, y, dy)
-
-    return jax.lax.fori_loop(0, iterations, step, y)
-
-
 @eqx.filter_jit
 @eqx.debug.assert_max_traces(max_traces=None)  # counts traces: see tests
 def _evaluate(game, options: SolverOptions, active, mesh, x0, t0, y, valid, sparsity=None):
@@ -273,13 +244,13 @@ def _evaluate(game, options: SolverOptions, active, mesh, x0, t0, y, valid, spar
 
     def block(x0, t0, y, valid):
         def residual_and_values(shooting, x0, t0, y):
-            return jax.vmap(lambda x, t, y: _trajectory(shooting, y, x, t, False)[1:])(x0, t0, y)
+            return jax.vmap(lambda x, t, y: shooting.trajectory(y, x, t, False)[1:])(x0, t0, y)
 
         _, found = residual_and_values(search, x0, t0, y)
 
         def refine(lanes):
             return jax.vmap(
-                lambda x, t, y: _plain_newton(newton, y, x, t, options.refine_iterations)
+                lambda x, t, y: newton_steps(newton, y, (x, t), options.refine_iterations)
             )(x0[lanes], t0[lanes], _take(y, lanes))
 
         # only the lanes the search solved (the others are kept as they are), not the
@@ -302,7 +273,7 @@ def _dense(game, options: SolverOptions, active, mesh, x0, t0, y):
     in those directions only, 4 of 12 for two players:
     `MultipleShooting.newton_correction(free=...)`) recovers
     them exactly; the active part comes refined to roundoff (`_evaluate`), so the whole
-    residual, which `_trajectory` then measures, is at roundoff too."""
+    residual, which `MultipleShooting.dense_output` then measures, is at roundoff too."""
     reduced = options.shooting(game, active)
     shooting = options.shooting(game)
     halved = MultipleShooting(game, options.num_segments, 2 * options.steps_per_segment)
@@ -318,17 +289,12 @@ def _dense(game, options: SolverOptions, active, mesh, x0, t0, y):
         if left_out:
             dy, _, _ = shooting.newton_correction(y_full, (x0b, t0b), free=left_out)
             y_full = jax.tree.map(lambda a, b: a + b, y_full, dy)
-        zs, values, res = _trajectory(shooting, y_full, x0b, t0b, save_steps=True)
+        ts, x, lam, u, values, res = shooting.dense_output(y_full, x0b, t0b)
         # the values again with half the RK4 step, from the same nodes: their change
         # estimates the discretisation's error in the values (RK4: the halved step's own
         # error is about 1/16 of it)
-        _, fine_values, _ = _trajectory(halved, y_full, x0b, t0b, save_steps=False)
+        _, fine_values, _ = halved.trajectory(y_full, x0b, t0b, save_steps=False)
         error = jnp.max(jnp.abs(fine_values - values) / jnp.maximum(jnp.abs(values), 1.0))
-        # each segment's last point repeats the next segment's first; keep the final one
-        z = jnp.concatenate([zs[:, :-1].reshape(-1, zs.shape[-1]), zs[-1, -1:]])
-        x, lam = unpack(game, z)
-        u = jax.vmap(lambda xi, li: equilibrium_controls(game, xi, li))(x, lam)
-        ts = jnp.linspace(t0b, game.horizon, z.shape[0])
         return ts, x, lam, u, values, res, error
 
     return map_over_devices(mesh, lane, x0, t0, y)
@@ -534,7 +500,7 @@ def solve(
     Every (state, start) pair is one lane of a compiled, vmapped program: diffrax
     integrates the Pontryagin BVP on each segment (RK4, fixed steps, forward-mode
     Jacobians), a step-limited Newton (the steps of `ShootingNewton`, an `optimistix` root
-    finder, run on whole blocks of lanes by `nash_jax._batched_newton.newton_block`) solves
+    finder, run on whole blocks of lanes by `nash_jax._solver._newton.newton_block`) solves
     the condensed shooting system on a coarser grid, plain Newton steps refine the
     converged lanes on the returned one (`SolverOptions`), and per state the converged
     start with the lowest `sum_i V_i` is kept. The starts (docs/SOLVER.md, "The search"):
@@ -576,7 +542,7 @@ def solve(
       computes only the lanes that need it, in chunks of 16), not the slowest lane's.
       With several local devices (`jax.local_devices()`; on CPU one per core, see the
       package docstring) every batch is split over them along the lane axis
-      (`jax.sharding`, `nash_jax._devices.device_mesh`), and the lane count of a batch is
+      (`jax.sharding`, `nash_jax._solver._devices.device_mesh`), and the lane count of a batch is
       rounded up to a multiple of the device count; with one device nothing changes.
     - `progress`: optional callback `progress(lanes_done, lanes_total)` after each round.
 

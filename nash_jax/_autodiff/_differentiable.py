@@ -23,14 +23,15 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Bool, Float, Int, PyTree, Scalar
+from jaxtyping import Array, Bool, Float, Int, PyTree
 
-from ._game import AbstractGame
-from ._integrate import pack, segment_trajectory, unpack
-from ._pmp import equilibrium_controls, hamiltonians
-from ._shooting import MultipleShooting, ShootingUnknowns
-from ._solve import SolverOptions
-from ._x64 import enable_x64
+from .._game import AbstractGame
+from .._pmp import hamiltonians
+from .._solver._integrate import pack
+from .._solver._newton import newton_polish
+from .._solver._shooting import MultipleShooting, ShootingLinearisation, ShootingUnknowns
+from .._solver._solve import SolverOptions
+from .._x64 import enable_x64
 
 _MAX_CONDITION = 1e12
 """Tangent systems with a larger condition number are flagged (`gradient_ok=False`)."""
@@ -78,61 +79,6 @@ class DifferentiableEquilibrium(eqx.Module):
 # ---------------------------------------------------------------------------------------
 
 
-class _Linearisation(eqx.Module):
-    """The shooting Jacobian `F_y` at a point, condensed: segment Jacobians `G_j`, the
-    terminal block `C`, the propagated co-state sensitivities `S_j` and the `(m, m)`
-    matrix `K = C G_{M-1} S_{M-1}`."""
-
-    jacs: Float[Array, "M d d"]
-    c_jac: Float[Array, "m d"]
-    S_rest: Float[Array, "M-1 d m"]
-    K: Float[Array, "m m"]
-
-
-def _linearise(
-    shooting: MultipleShooting, y: ShootingUnknowns, x0, t0
-) -> tuple[_Linearisation, Array, Array]:
-    """The condensed Jacobian at `y`, and the residual `(defects (M-1, d), terminal (m,))`
-    there (one sweep of forward-mode segment Jacobians)."""
-    zs = shooting.node_states(y, x0)
-    h = shooting.segment_duration(t0)
-
-    ends, jacs = jax.vmap(shooting._flow_and_jacobian, in_axes=(0, None))(zs, h)
-    defects = ends[:-1] - zs[1:]
-    terminal = shooting.terminal_residual(ends[-1])
-    c_jac = jax.jacfwd(shooting.terminal_residual)(ends[-1])
-    n, d = x0.shape[0], zs.shape[-1]
-    m = d - n
-    S0 = jnp.zeros((d, m), zs.dtype).at[n:, :].set(jnp.eye(m, dtype=zs.dtype))
-
-    def propagate(S, G):
-        nxt = G @ S
-        return nxt, nxt
-
-    S_last, S_rest = jax.lax.scan(propagate, S0, jacs[:-1])
-    K = c_jac @ (jacs[-1] @ S_last)
-    return _Linearisation(jacs, c_jac, S_rest, K), defects, terminal
-
-
-def _solve_linear(lin: _Linearisation, defects, terminal) -> ShootingUnknowns:
-    """The `dy` with `F_y dy = -(defects, terminal)`, by condensing (as
-    `MultipleShooting.newton_correction`). Linear in the right-hand side, so JAX
-    transposes it for reverse mode."""
-    d = lin.jacs.shape[-1]
-
-    def propagate(s, inputs):
-        G, r = inputs
-        nxt = G @ s + r
-        return nxt, nxt
-
-    s0 = jnp.zeros(d, defects.dtype)
-    s_last, s_rest = jax.lax.scan(propagate, s0, (lin.jacs[:-1], defects))
-    k = terminal + lin.c_jac @ (lin.jacs[-1] @ s_last)
-    a = jnp.linalg.solve(lin.K, -k)
-    dnodes = jnp.einsum("jdp,p->jd", lin.S_rest, a) + s_rest
-    return ShootingUnknowns(a, dnodes)
-
-
 # ---------------------------------------------------------------------------------------
 # The root, with its implicit derivative
 # ---------------------------------------------------------------------------------------
@@ -140,69 +86,6 @@ def _solve_linear(lin: _Linearisation, defects, terminal) -> ShootingUnknowns:
 
 def _shooting(game, options: SolverOptions) -> MultipleShooting:
     return MultipleShooting(game, options.num_segments, options.steps_per_segment)
-
-
-def _max_abs(defects, terminal):
-    r = jnp.maximum(jnp.max(jnp.abs(defects)), jnp.max(jnp.abs(terminal)))
-    return jnp.where(jnp.isfinite(r), r, jnp.inf)
-
-
-class _NewtonCarry(eqx.Module):
-    y: ShootingUnknowns  # the last point evaluated
-    lin: _Linearisation  # the condensed Jacobian there
-    residual: Scalar  # the max-abs residual there
-    y_next: ShootingUnknowns  # the next point to evaluate
-    evaluations: Array
-    done: Array
-
-
-def _newton(shooting, y0, x0, t0, *, tol, max_iterations, max_step, backtracking, armijo=1e-4):
-    """Newton on the shooting system from `y0` until the max-abs residual is below `tol`
-    (or `max_iterations` steps), with `ShootingNewton`'s step control (the correction
-    scaled to at most `max_step` per unknown, then Armijo backtracking over the trial
-    fractions `backtracking`).
-
-    As `ShootingNewton`, it takes the step from the first point whose residual is below
-    `tol` too: the returned root is then accurate to about the square of `tol` (roundoff
-    permitting), so central differences of the polished solution resolve derivatives far
-    below `tol / h`. The condensed Jacobian returned is the one of that last point (one
-    converged Newton step away, a relative difference of the order of `tol`).
-
-    **Returns:** `(y, linearisation, residual, steps)`, `residual` the max-abs residual
-    of the last point evaluated (before the final step).
-    """
-    zeros_lin = jax.eval_shape(lambda: _linearise(shooting, y0, x0, t0)[0])
-    zeros_lin = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), zeros_lin)
-    fractions = jnp.asarray(backtracking, x0.dtype)
-
-    def merit(y):
-        defects, terminal = shooting.residual(y, (x0, t0))
-        m = jnp.sum(defects**2) + jnp.sum(terminal**2)
-        return jnp.where(jnp.isfinite(m), m, jnp.inf)
-
-    def body(c: _NewtonCarry) -> _NewtonCarry:
-        y = c.y_next
-        lin, defects, terminal = _linearise(shooting, y, x0, t0)
-        residual = _max_abs(defects, terminal)
-        done = (residual < tol) | (c.evaluations >= max_iterations) | ~jnp.isfinite(residual)
-        dy = _solve_linear(lin, defects, terminal)
-        size = jnp.max(jnp.array([jnp.max(jnp.abs(a)) for a in jax.tree.leaves(dy)]))
-        scale = jnp.minimum(1.0, max_step / size)
-        if len(backtracking) > 1:
-            lengths = scale * fractions
-            trials = jax.vmap(lambda s: merit(jax.tree.map(lambda a, b: a + s * b, y, dy)))(lengths)
-            here = jnp.sum(defects**2) + jnp.sum(terminal**2)
-            accept = trials <= (1.0 - 2 * armijo * lengths) * here
-            scale = lengths[jnp.where(jnp.any(accept), jnp.argmax(accept), len(backtracking) - 1)]
-        y_next = jax.tree.map(lambda a, b: a + scale * b, y, dy)
-        return _NewtonCarry(y, lin, residual, y_next, c.evaluations + 1, done)
-
-    inf = jnp.asarray(jnp.inf, x0.dtype)
-    init = _NewtonCarry(y0, zeros_lin, inf, y0, jnp.array(0), jnp.array(False))
-    out = jax.lax.while_loop(lambda c: ~c.done, body, init)
-    converged = out.residual < tol
-    y = jax.tree.map(lambda a, b: jnp.where(converged, a, b), out.y_next, out.y)
-    return y, out.lin, out.residual, out.evaluations - 1 + converged
 
 
 def _polish(game, x0, t0, y_warm, *, options, tol, max_iterations, max_condition):
@@ -214,9 +97,9 @@ def _polish(game, x0, t0, y_warm, *, options, tol, max_iterations, max_condition
     and reaching an equilibrium from afar is `nash_jax.solve`'s job. (Backtracking would
     also cost compile time in every differentiated program.)"""
     shooting = _shooting(game, options)
-    y, lin, residual, iterations = _newton(
-        shooting, y_warm, x0, t0, tol=tol, max_iterations=max_iterations,
-        max_step=options.max_step, backtracking=(1.0,),
+    y, lin, residual, iterations = newton_polish(
+        shooting, y_warm, (x0, t0), tol=tol, max_iterations=max_iterations,
+        max_step=options.max_step,
     )  # fmt: skip
     finite_y = jnp.all(jnp.array([jnp.all(jnp.isfinite(a)) for a in jax.tree.leaves(y)]))
     # where Newton diverged, fall back to the warm start (its finite entries), so that the
@@ -231,7 +114,7 @@ def _polish(game, x0, t0, y_warm, *, options, tol, max_iterations, max_condition
     ok = converged & finite & (condition <= max_condition)
     # a flagged sample's tangent system: zero Jacobians and K = I keep every tangent and
     # cotangent finite (and they are masked to zero anyway)
-    lin = _Linearisation(
+    lin = ShootingLinearisation(
         jacs=jnp.where(ok, lin.jacs, 0.0),
         c_jac=jnp.where(ok, lin.c_jac, 0.0),
         S_rest=jnp.where(ok, lin.S_rest, 0.0),
@@ -277,7 +160,7 @@ def _root_jvp(primals, tangents, **settings):
         return shooting.residual(y, (x, t))
 
     _, (r_defects, r_terminal) = jax.jvp(residual, (diff_game, x0, t0), (t_diff_game, t_x0, t_t0))
-    dy = _solve_linear(lin, r_defects, r_terminal)
+    dy = lin.correction(r_defects, r_terminal)
     dy = jax.tree.map(lambda a: jnp.where(ok, a, 0.0), dy)
     return (y, diagnostics), (dy, jax.tree.map(lambda _: None, diagnostics))
 
@@ -305,22 +188,6 @@ def _warm_unknowns(shooting: MultipleShooting, warm_start, t0) -> ShootingUnknow
     nodes = _interp_columns(t_nodes, ts, jax.vmap(pack)(states, costates))
     costates0 = _interp_columns(t0, ts, costates).reshape(-1)
     return ShootingUnknowns(costates0, nodes)
-
-
-def _outputs(shooting: MultipleShooting, y: ShootingUnknowns, x0, t0):
-    game = shooting.game
-    zs0 = shooting.node_states(y, x0)
-    h = shooting.segment_duration(t0)
-    zs, costs = jax.vmap(
-        lambda z: segment_trajectory(game, z, h, shooting.steps_per_segment, True)
-    )(zs0)
-    # each segment's last point repeats the next segment's first; keep the final one
-    z = jnp.concatenate([zs[:, :-1].reshape(-1, zs.shape[-1]), zs[-1, -1:]])
-    x, lam = unpack(game, z)
-    u = jax.vmap(lambda xi, li: equilibrium_controls(game, xi, li))(x, lam)
-    ts = jnp.linspace(t0, game.horizon, z.shape[0])
-    values = jnp.sum(costs, axis=0) + game.terminal_loss(zs[-1, -1, : game.state_dim])
-    return ts, x, lam, u, values
 
 
 def _check(game: AbstractGame, x0, t0, warm_start, options, tol, max_iterations):
@@ -410,7 +277,7 @@ def differentiable_equilibrium(
     y, (residual, converged, condition, ok, iterations) = _root(
         game, x0, t0, y_warm, **settings
     )
-    ts, x, lam, u, values = _outputs(shooting, y, x0, t0)
+    ts, x, lam, u, values = shooting.dense_output(y, x0, t0)[:5]
 
     def hold(a):  # a flagged sample does not move under differentiation
         return jnp.where(ok, a, jax.lax.stop_gradient(a))

@@ -6,9 +6,9 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ._game import AbstractGame
+from .._game import AbstractGame
 from ._integrate import RK4, integrate_fixed, pack
-from ._pmp import control_owners, terminal_costates
+from .._pmp import control_owners, terminal_costates
 from ._shooting import ShootingUnknowns
 
 

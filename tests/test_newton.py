@@ -1,4 +1,4 @@
-"""`nash_jax._batched_newton.newton_block` (the Newton rounds of `solve`) against
+"""`nash_jax._solver._newton.newton_block` (the Newton rounds of `solve`) against
 `optimistix.root_find` with `ShootingNewton` lane by lane, and the restricted Newton
 correction of `solve`'s dense pass (`MultipleShooting.newton_correction(free=...)`).
 
@@ -17,9 +17,10 @@ import optimistix as optx
 import pytest
 
 import nash_jax
-from nash_jax import _solve
-from nash_jax._batched_newton import map_packed, newton_block
-from nash_jax._shooting import ShootingUnknowns, solve_shooting
+from nash_jax._solver import _solve
+from nash_jax._solver._newton import map_packed, newton_block
+from nash_jax._solver._newton import solve_shooting
+from nash_jax._solver._shooting import ShootingUnknowns
 
 OPTIONS = nash_jax.SolverOptions(num_segments=8, steps_per_segment=4, search_steps_per_segment=None)
 LANES = 32

@@ -10,8 +10,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, PyTree
 
-from ._game import AbstractGame
-from ._pmp import equilibrium_controls, pmp_vector_field
+from .._game import AbstractGame
+from .._pmp import equilibrium_controls, pmp_vector_field
 
 
 class RK4(diffrax.AbstractSolver):

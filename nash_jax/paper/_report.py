@@ -1,5 +1,5 @@
 """The experiment's report: statistics, the paper's Fig. 3 and Fig. 4, and RESULTS.md
-(see `nash_jax._experiment`)."""
+(see `nash_jax.paper._experiment`)."""
 
 import io
 import json
@@ -11,8 +11,8 @@ import numpy as np
 from matplotlib.figure import Figure
 from scipy import stats
 
-from ._io import atomic_write as _atomic_write
-from .data._grid import collisions
+from .._io import atomic_write as _atomic_write
+from ..data._grid import collisions
 
 _COLORS = {"value": "tab:blue", "static": "tab:green", "active": "tab:orange"}
 _LABELS = {"value": "value network", "static": "co-state network (static)", "active": "co-state network (active)"}
@@ -169,8 +169,8 @@ def _markdown(summary: dict, config, wall_seconds: float, work_seconds: float) -
 
 def write_report(out: Path, ctx, config, *, wall_seconds: float) -> dict:
     """Statistics, figures and RESULTS.md of an experiment directory into `out/report`."""
-    from .learn._checkpoint import load_models
-    from .learn._closed_loop import closed_loop
+    from ..learn._checkpoint import load_models
+    from ..learn._closed_loop import closed_loop
 
     out = Path(out)
     report = out / "report"

@@ -13,7 +13,7 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Patch, Rectangle
 
-from ._equilibria import Equilibria
+from .._equilibria import Equilibria
 
 COLOR_BY = ("first", "guess")
 """Ways to colour the trajectories: who passes the intersection first, or winning guess."""

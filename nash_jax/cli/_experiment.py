@@ -39,7 +39,7 @@ def _word_list(text: str) -> tuple[str, ...]:
 
 def register(sub) -> None:
     """Add `experiment` and `reproduce` to the `nash-jax` parser's subparsers `sub`."""
-    from .cli import _positive_int
+    from . import _positive_int
 
     e = sub.add_parser(
         "experiment",
@@ -76,8 +76,8 @@ def _log(text: str) -> None:
 
 def _run(out: Path, data: Path, config) -> int:
     import nash_jax
-    from ._experiment import run_experiment
-    from .cli import _UsageError
+    from ..paper._experiment import run_experiment
+    from . import _UsageError
 
     try:
         summary = run_experiment(out, data, nash_jax.intersection(), config, log=_log)
@@ -92,8 +92,8 @@ def _run(out: Path, data: Path, config) -> int:
 
 
 def _experiment(args) -> int:
-    from ._experiment import ExperimentConfig
-    from .cli import _UsageError
+    from ..paper._experiment import ExperimentConfig
+    from . import _UsageError
 
     try:
         config = ExperimentConfig(sizes=args.sizes, runs=args.runs, methods=args.methods, seed=args.seed,
@@ -105,8 +105,8 @@ def _experiment(args) -> int:
 
 def _reproduce(args) -> int:
     import nash_jax
-    from . import data as data_api
-    from ._experiment import ExperimentConfig
+    from .. import data as data_api
+    from ..paper._experiment import ExperimentConfig
 
     out = args.out or Path("runs/reproduce-quick" if args.quick else "runs/reproduce")
     start = time.perf_counter()
@@ -134,6 +134,6 @@ def _reproduce(args) -> int:
 
 
 if __name__ == "__main__":
-    from .cli import main
+    from . import main
 
     sys.exit(main(["reproduce", *sys.argv[1:]]))

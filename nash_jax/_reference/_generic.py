@@ -8,7 +8,7 @@ a mesh `solve_bvp` refines until its residual is below `tol`), the Newton iterat
 the quadrature of the values are scipy's and this module's. So an agreement of the two is
 evidence for the shooting, the RK4 grid and the search, not for the autodiff-derived
 conditions themselves: those are checked against hand-derived ones elsewhere (the
-intersection game's `nash_jax._scipy_reference`, the closed form of the linear-quadratic
+intersection game's `nash_jax._reference._intersection`, the closed form of the linear-quadratic
 game in `nash_jax.games._linear_quadratic`).
 
 Conventions as `nash_jax._pmp` (the paper's): the BVP unknown is
@@ -33,11 +33,11 @@ import numpy as np
 from jaxtyping import Array, Float
 from scipy.integrate import solve_bvp
 
-from ._game import AbstractGame, check_game
-from ._guesses import constant_control_guess
-from ._integrate import RK4, integrate_fixed, pack, unpack
-from ._pmp import equilibrium_controls, pmp_vector_field, terminal_costates
-from ._x64 import enable_x64, float64_game
+from .._game import AbstractGame, check_game
+from .._solver._guesses import constant_control_guess
+from .._solver._integrate import RK4, integrate_fixed, pack, unpack
+from .._pmp import equilibrium_controls, pmp_vector_field, terminal_costates
+from .._x64 import enable_x64, float64_game
 
 __all__ = [
     "BVPBatchResult",

@@ -36,7 +36,7 @@ killed `train` rerun with the same arguments resumes from it; removed once done.
 
 def register(sub) -> None:
     """Add `train` and `evaluate` to the `nash-jax` parser's `sub` (subparsers)."""
-    from ..cli import _nonnegative_float, _nonnegative_int, _positive_float, _positive_int
+    from . import _nonnegative_float, _nonnegative_int, _positive_float, _positive_int
 
     t = sub.add_parser(
         "train",
@@ -83,13 +83,13 @@ def register(sub) -> None:
 
 
 def _usage(message: str):
-    from ..cli import _UsageError
+    from . import _UsageError
 
     return _UsageError(message)
 
 
 def writable_directory(path: Path, flag: str) -> Path:
-    from ..cli import writable_directory
+    from . import writable_directory
 
     return writable_directory(path, flag)
 
@@ -142,7 +142,7 @@ def _train(args: argparse.Namespace) -> int:
 
     from nash_jax.data import trajectory_structure
 
-    from . import _checkpoint, _models, _samples, _train as train_mod
+    from ..learn import _checkpoint, _models, _samples, _train as train_mod
 
     try:
         options = train_mod.TrainOptions(
@@ -262,7 +262,7 @@ def _evaluate(args: argparse.Namespace) -> int:
 
     from nash_jax.data import collisions
 
-    from . import _checkpoint, _closed_loop
+    from ..learn import _checkpoint, _closed_loop
 
     model_path = args.model / MODEL_FILE if args.model.is_dir() else args.model
     if not model_path.is_file():

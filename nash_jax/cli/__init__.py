@@ -23,13 +23,13 @@ from pathlib import Path
 
 import numpy as np
 
-from .games._catalogue import CATALOGUE, GAME_CLASSES, catalogue_game, game_from_metadata
+from ..games._catalogue import CATALOGUE, GAME_CLASSES, catalogue_game, game_from_metadata
 
 EXIT_OK = 0
 EXIT_USAGE = 2
 
 
-_EXTENSIONS = ("nash_jax.learn._cli", "nash_jax._cli_experiment")
+_EXTENSIONS = ("nash_jax.cli._learn", "nash_jax.cli._experiment")
 """Modules adding subcommands: each has `register(subparsers)`, which adds its parsers and
 sets `handler=` (a function `(args) -> exit code`) as each parser's default."""
 
@@ -115,7 +115,7 @@ def _nonnegative_float(text: str) -> float:
 
 
 def _parser() -> argparse.ArgumentParser:
-    from . import __version__
+    from .. import __version__
 
     parser = argparse.ArgumentParser(
         prog="nash-jax",
@@ -289,7 +289,7 @@ def _solve(args: argparse.Namespace) -> int:
         progress.close()
     wall = time.perf_counter() - progress.start
 
-    from ._io import save_equilibria
+    from .._io import save_equilibria
 
     extra = {
         "n": args.n,
@@ -311,9 +311,9 @@ def _draw(eq, out: Path, *, game=None, zone=None, color_by: str = "first", guess
     """Draw `eq` to `out` and say so: the two-player intersection (a `game` of that
     class, or a saved file's collision `zone`) in the `(d_1, d_2)` plane (the paper's
     Fig. 2a), any other `game` against time (`nash_jax._plot_game`)."""
-    from ._plot import plot_trajectories
-    from ._plot_game import plot_game_trajectories
-    from .games._intersection import IntersectionGame
+    from ..paper._plot import plot_trajectories
+    from .._plot_game import plot_game_trajectories
+    from ..games._intersection import IntersectionGame
 
     converged = np.asarray(eq.converged, dtype=bool)
     drawn = (f"drew {int(converged.sum())} of {converged.size} trajectories "
@@ -331,8 +331,8 @@ def _draw(eq, out: Path, *, game=None, zone=None, color_by: str = "first", guess
 def search_summary(eq) -> str:
     """Two lines on how the search went: converged states found by a single start (not
     `confident`), distinct equilibria per state, and every start's `GuessStatus`."""
-    from ._equilibria import GuessStatus
-    from ._solve import DISCRETISATION_RTOL
+    from .._equilibria import GuessStatus
+    from .._solver._solve import DISCRETISATION_RTOL
 
     converged = np.asarray(eq.converged, dtype=bool)
     doubtful = int(np.sum(converged & ~np.asarray(eq.confident, dtype=bool)))
@@ -380,7 +380,7 @@ def _print_summary(eq, wall: float, first: float | None, out: Path) -> None:
 
 
 def _plot(args: argparse.Namespace) -> int:
-    from ._io import collision_zone_from_metadata, load_equilibria
+    from .._io import collision_zone_from_metadata, load_equilibria
 
     if args.dataset is not None:
         return _plot_dataset(args)
@@ -409,10 +409,10 @@ def _plot(args: argparse.Namespace) -> int:
 
 
 def _plot_dataset(args: argparse.Namespace) -> int:
-    """`nash-jax plot --dataset DIR --out OUT`: the paper's Fig. 2 (nash_jax._figures)."""
+    """`nash-jax plot --dataset DIR --out OUT`: the paper's Fig. 2 (nash_jax.paper._figures)."""
     import nash_jax
 
-    from . import _figures
+    from ..paper import _figures
 
     if args.path is not None:
         raise _UsageError("give either an .npz file or --dataset DIR, not both")
@@ -549,7 +549,7 @@ def _print_structure_summary(ds) -> None:
     or fitted now where the shards have none (format 1)."""
     from nash_jax.data import _structure
 
-    from .games._intersection import IntersectionGame
+    from ..games._intersection import IntersectionGame
 
     try:
         game = ds.game()
@@ -624,7 +624,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         args.argv = argv
     except SystemExit as e:  # argparse has printed usage and the error (or --help)
         return int(e.code) if isinstance(e.code, int) else EXIT_USAGE
-    from ._compilation_cache import enable_compilation_cache
+    from .._solver._compilation_cache import enable_compilation_cache
 
     enable_compilation_cache()  # before anything compiles (docs/CLI.md, "Compilation cache")
     try:

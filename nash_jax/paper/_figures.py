@@ -14,7 +14,7 @@ co-state structure fitted by `fit_costate_structure`; the results are cached in 
 beside the figures (written atomically), so drawing again is instant.
 
 Matplotlib is used through its object interface (`matplotlib.figure.Figure`, Agg), as in
-`nash_jax._plot`.
+`nash_jax.paper._plot`.
 """
 
 import dataclasses
@@ -30,12 +30,12 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Rectangle
 
-from ._game import AbstractGame
-from ._io import game_metadata, options_metadata
+from .._game import AbstractGame
+from .._io import game_metadata, options_metadata
 from ._plot import _FIRST_COLORS, _FIRST_LABELS, passing_order
-from ._solve import SolverOptions, solve
-from .data._dataset import Dataset, _atomic_write, _npz_bytes, _plain
-from .data._structure import fit_costate_structure
+from .._solver._solve import SolverOptions, solve
+from ..data._dataset import Dataset, _atomic_write, _npz_bytes, _plain
+from ..data._structure import fit_costate_structure
 
 SLICE_FORMAT = "nash_jax.fig2_slices/1"
 """The `format` tag of the slice cache."""
@@ -112,7 +112,7 @@ def slice_states(game: AbstractGame, grid: int) -> tuple[np.ndarray, ...]:
 
 
 def _cache_meta(game, options, grid) -> dict:
-    from . import __version__
+    from .. import __version__
 
     return _plain(
         {
