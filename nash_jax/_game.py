@@ -169,3 +169,18 @@ def check_game(game: AbstractGame, caller: str) -> None:
             f"{caller}: the game's `player_states` must hold one tuple of state entries in "
             f"0..{n - 1} per player, got {game.player_states!r}"
         )
+
+
+def check_start(caller: str, game: AbstractGame, x0, t0) -> tuple[np.ndarray, float, float]:
+    """One initial state and time of `game` for a host-side (NumPy) solver: `(x0, t0, T)`
+    as floats, or a ValueError naming `caller` and the bad argument with its accepted
+    range."""
+    x0 = np.asarray(x0, dtype=float)
+    n = game.state_dim
+    if x0.shape != (n,) or not np.all(np.isfinite(x0)):
+        raise ValueError(f"{caller}: `x0` must be a finite ({n},) array, got {x0!r}")
+    T = float(np.asarray(game.horizon))
+    t0 = float(t0)
+    if not 0.0 <= t0 < T:
+        raise ValueError(f"{caller}: `t0` must lie in [0, T={T}), got {t0}")
+    return x0, t0, T

@@ -19,7 +19,6 @@ with the control law `u*(x, lambda)` substituted, `x(t0) = x0` and
 
 from __future__ import annotations
 
-import multiprocessing
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -33,11 +32,12 @@ import numpy as np
 from jaxtyping import Array, Float
 from scipy.integrate import solve_bvp
 
-from .._game import AbstractGame, check_game
+from .._game import AbstractGame, check_game, check_start
 from .._solver._guesses import constant_control_guess
 from .._solver._integrate import RK4, integrate_fixed, pack, unpack
 from .._pmp import equilibrium_controls, pmp_vector_field, terminal_costates
 from .._x64 import enable_x64, float64_game
+from ._pool import map_jobs
 
 __all__ = [
     "BVPBatchResult",
@@ -366,14 +366,7 @@ def solve_bvp_game(
     enable_x64()
     check_game(game, "solve_bvp_game")
     game = float64_game(game)
-    n = game.state_dim
-    x0 = np.asarray(x0, dtype=float)
-    if x0.shape != (n,) or not np.all(np.isfinite(x0)):
-        raise ValueError(f"solve_bvp_game: `x0` must be a finite ({n},) array, got {x0!r}")
-    T = float(np.asarray(game.horizon))
-    t0 = float(t0)
-    if not 0.0 <= t0 < T:
-        raise ValueError(f"solve_bvp_game: `t0` must lie in [0, T={T}), got {t0}")
+    x0, t0, T = check_start("solve_bvp_game", game, x0, t0)
     if not isinstance(n_nodes, int) or n_nodes < 3:
         raise ValueError(f"solve_bvp_game: `n_nodes` must be an integer >= 3, got {n_nodes!r}")
     rows = _guess_rows(game, guesses)
@@ -429,11 +422,6 @@ def _summary(args: tuple[Any, ...]) -> dict[str, Any]:
     }
 
 
-def _indexed(item: tuple[int, tuple[Any, ...]]) -> tuple[int, dict[str, Any]]:
-    k, job = item
-    return k, _summary(job)
-
-
 def solve_bvp_games(
     game: AbstractGame,
     X0: np.ndarray,
@@ -466,19 +454,7 @@ def solve_bvp_games(
         (game, X0[k], float(t0s[k]), rows, tol, max_nodes, n_nodes, residual_factor)
         for k in range(N)
     ]
-    out: list[dict[str, Any] | None] = [None] * N
-    if processes > 1 and N > 1:
-        ctx = multiprocessing.get_context("spawn")
-        with ctx.Pool(processes=min(processes, N)) as pool:
-            for done, (k, r) in enumerate(pool.imap_unordered(_indexed, list(enumerate(jobs))), 1):
-                out[k] = r
-                if progress is not None:
-                    progress(done, N)
-    else:
-        for k, job in enumerate(jobs):
-            out[k] = _summary(job)
-            if progress is not None:
-                progress(k + 1, N)
+    out = map_jobs(_summary, jobs, processes, progress)
     rs = [r for r in out if r is not None]
     return BVPBatchResult(
         values=np.stack([r["values"] for r in rs]),

@@ -37,7 +37,6 @@ Initial-guess families:
 
 from __future__ import annotations
 
-import multiprocessing
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -46,6 +45,8 @@ from typing import Any
 import numpy as np
 from scipy.integrate import simpson, solve_bvp
 from scipy.special import expit
+
+from ._pool import map_jobs
 
 __all__ = [
     "DEFAULT_GUESSES_7",
@@ -856,19 +857,7 @@ def solve_states(
          analytic_jacobian)
         for k in range(n)
     ]
-    out: list[dict[str, Any] | None] = [None] * n
-    if processes > 1 and n > 1:
-        ctx = multiprocessing.get_context("spawn")
-        with ctx.Pool(processes=min(processes, n)) as pool:
-            for done, (k, r) in enumerate(pool.imap_unordered(_indexed_worker, list(enumerate(jobs))), 1):
-                out[k] = r
-                if progress is not None:
-                    progress(done, n)
-    else:
-        for k, job in enumerate(jobs):
-            out[k] = _solve_state_summary(job)
-            if progress is not None:
-                progress(k + 1, n)
+    out = map_jobs(_solve_state_summary, jobs, processes, progress)
     rs: list[dict[str, Any]] = [r for r in out if r is not None]
     return BatchResult(
         values=np.stack([r["values"] for r in rs]),
@@ -883,12 +872,6 @@ def solve_states(
         t_eval=t_eval_arr,
         guesses=np.array(guesses),
     )
-
-
-def _indexed_worker(item: tuple[int, tuple[Any, ...]]) -> tuple[int, dict[str, Any]]:
-    """Top-level (spawn-safe) wrapper keeping the job index."""
-    k, job = item
-    return k, _solve_state_summary(job)
 
 
 if __name__ == "__main__":

@@ -11,7 +11,7 @@ import numpy as np
 import scipy.linalg
 from jaxtyping import Array, Float
 
-from .._game import AbstractGame
+from .._game import AbstractGame, check_start
 from .._x64 import enable_x64
 
 
@@ -417,6 +417,22 @@ def _terminal_conditions(game: LinearQuadraticGame) -> np.ndarray:
     return L
 
 
+def _initial_point(caller: str, game: LinearQuadraticGame, Phi: np.ndarray, x0: np.ndarray) -> np.ndarray:
+    """The augmented BVP state `z(t0) = (x0, lambda(t0), 1)` whose image `Phi z(t0)` meets
+    the terminal conditions (one linear system for `lambda(t0)`)."""
+    n, P = game.state_dim, game.n_players
+    L = _terminal_conditions(game)
+    z0 = np.concatenate([x0, np.zeros(P * n), [1.0]])
+    lhs = L @ Phi[:, n:-1]
+    if np.linalg.cond(lhs) > 1e12:
+        raise ValueError(
+            f"{caller}: the terminal conditions are singular on this horizon (no unique "
+            "open-loop Nash equilibrium)"
+        )
+    z0[n:-1] = np.linalg.solve(lhs, -L @ (Phi @ z0))
+    return z0
+
+
 def lq_open_loop_nash(
     game: LinearQuadraticGame, x0: np.ndarray, t0: float = 0.0, *, values: bool = True
 ) -> LQEquilibrium:
@@ -444,31 +460,15 @@ def lq_open_loop_nash(
     **Raises:** `ValueError` for a wrong shape or `t0`, or when the terminal conditions are
     singular (the open-loop equilibrium is not unique on this horizon).
     """
-    x0 = np.asarray(x0, dtype=float)
+    x0, t0, T = check_start("lq_open_loop_nash", game, x0, t0)
     n, P = game.state_dim, game.n_players
-    if x0.shape != (n,) or not np.all(np.isfinite(x0)):
-        raise ValueError(f"lq_open_loop_nash: `x0` must be a finite ({n},) array, got {x0!r}")
-    T = float(np.asarray(game.horizon))
-    t0 = float(t0)
-    if not 0.0 <= t0 < T:
-        raise ValueError(f"lq_open_loop_nash: `t0` must lie in [0, T={T}), got {t0}")
     tau = T - t0
     M, K, W = _lq_matrices(game)
     d = M.shape[0]
     Phi = scipy.linalg.expm(M * tau)
     QT, s = np.asarray(game.QT, dtype=float), np.asarray(game.s, dtype=float)
-    L = _terminal_conditions(game)
-    known = np.concatenate([x0, np.zeros(P * n), [1.0]])
-    lhs = L @ Phi[:, n:-1]
-    rhs = -L @ (Phi @ known)
-    if np.linalg.cond(lhs) > 1e12:
-        raise ValueError(
-            "lq_open_loop_nash: the terminal conditions are singular on this horizon (no "
-            "unique open-loop Nash equilibrium)"
-        )
-    lam0 = np.linalg.solve(lhs, rhs)
-    z0 = known.copy()
-    z0[n:-1] = lam0
+    z0 = _initial_point("lq_open_loop_nash", game, Phi, x0)
+    lam0 = z0[n:-1]
     zT = Phi @ z0
     x_T = zT[:n]
     out = np.full(P, np.nan)
@@ -540,25 +540,15 @@ def lq_rk4_open_loop_nash(
     """
     if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
         raise ValueError(f"lq_rk4_open_loop_nash: `steps` must be an integer >= 1, got {steps!r}")
-    x0 = np.asarray(x0, dtype=float)
+    x0, t0, T = check_start("lq_rk4_open_loop_nash", game, x0, t0)
     n, P = game.state_dim, game.n_players
-    if x0.shape != (n,) or not np.all(np.isfinite(x0)):
-        raise ValueError(f"lq_rk4_open_loop_nash: `x0` must be a finite ({n},) array, got {x0!r}")
-    T = float(np.asarray(game.horizon))
-    t0 = float(t0)
-    if not 0.0 <= t0 < T:
-        raise ValueError(f"lq_rk4_open_loop_nash: `t0` must lie in [0, T={T}), got {t0}")
     h = (T - t0) / steps
     M, K, W = _lq_matrices(game)
     d = M.shape[0]
     X = M * h
     S = np.eye(d) + X + X @ X / 2 + X @ X @ X / 6 + X @ X @ X @ X / 24
-    Phi = np.linalg.matrix_power(S, steps)
-    L = _terminal_conditions(game)
-    known = np.concatenate([x0, np.zeros(P * n), [1.0]])
-    lam0 = np.linalg.solve(L @ Phi[:, n:-1], -L @ (Phi @ known))
-    z = known.copy()
-    z[n:-1] = lam0
+    z = _initial_point("lq_rk4_open_loop_nash", game, np.linalg.matrix_power(S, steps), x0)
+    lam0 = z[n:-1].copy()
     costs = np.zeros(P)
     loss = lambda y: np.einsum("d,pde,e->p", y, W, y)  # noqa: E731
     for _ in range(steps):
