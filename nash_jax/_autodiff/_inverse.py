@@ -10,10 +10,10 @@ import numpy as np
 import optax
 from jaxtyping import Array, ArrayLike, Float
 
-from ._differentiable import DifferentiableEquilibrium, differentiable_equilibrium
 from .._game import AbstractGame
 from .._solver._solve import SolverOptions, solve
 from .._x64 import enable_x64, float64_game
+from ._differentiable import DifferentiableEquilibrium, differentiable_equilibrium
 
 
 class GameFit(eqx.Module):

@@ -33,9 +33,9 @@ from jaxtyping import Array, Float
 from scipy.integrate import solve_bvp
 
 from .._game import AbstractGame, check_game, check_start
+from .._pmp import equilibrium_controls, pmp_vector_field, terminal_costates
 from .._solver._guesses import constant_control_guess
 from .._solver._integrate import RK4, integrate_fixed, pack, unpack
-from .._pmp import equilibrium_controls, pmp_vector_field, terminal_costates
 from .._x64 import enable_x64, float64_game
 from ._pool import map_jobs
 

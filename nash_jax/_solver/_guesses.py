@@ -7,8 +7,8 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from .._game import AbstractGame
-from ._integrate import RK4, integrate_fixed, pack
 from .._pmp import control_owners, terminal_costates
+from ._integrate import RK4, integrate_fixed, pack
 from ._shooting import ShootingUnknowns
 
 

@@ -10,14 +10,14 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from jaxtyping import ArrayLike, Float
 
-from ._devices import DEVICE_AXIS, device_mesh, map_device_blocks, map_over_devices
 from .._equilibria import Equilibria, GuessStatus
 from .._game import AbstractGame, check_game
-from ._guesses import constant_control_guess
 from .._pmp import active_components, jacobian_sparsity
+from .._x64 import enable_x64, float64_game
+from ._devices import DEVICE_AXIS, device_mesh, map_device_blocks, map_over_devices
+from ._guesses import constant_control_guess
 from ._newton import ShootingNewton, map_packed, newton_block, newton_steps
 from ._shooting import MultipleShooting, ShootingUnknowns
-from .._x64 import enable_x64, float64_game
 
 
 class SolverOptions(eqx.Module):

@@ -311,9 +311,9 @@ def _draw(eq, out: Path, *, game=None, zone=None, color_by: str = "first", guess
     """Draw `eq` to `out` and say so: the two-player intersection (a `game` of that
     class, or a saved file's collision `zone`) in the `(d_1, d_2)` plane (the paper's
     Fig. 2a), any other `game` against time (`nash_jax._plot_game`)."""
-    from ..paper._plot import plot_trajectories
     from .._plot_game import plot_game_trajectories
     from ..games._intersection import IntersectionGame
+    from ..paper._plot import plot_trajectories
 
     converged = np.asarray(eq.converged, dtype=bool)
     drawn = (f"drew {int(converged.sum())} of {converged.size} trajectories "

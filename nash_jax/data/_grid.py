@@ -16,8 +16,8 @@ import numpy as np
 
 from .._equilibria import Equilibria
 from .._game import AbstractCollisionGame, AbstractGame
-from .._solver._integrate import pack, unpack
 from .._pmp import equilibrium_controls, pmp_vector_field
+from .._solver._integrate import pack, unpack
 from .._x64 import enable_x64, float64_game
 
 GRID_ATOL = 1e-9

@@ -38,10 +38,10 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from .._game import AbstractGame
-from .._solver._integrate import RK4, integrate_fixed, rows_times
 from .._pmp import costate_dynamics, equilibrium_controls
-from ._structured_costate import structured_costate
+from .._solver._integrate import RK4, integrate_fixed, rows_times
 from ._models import require_intersection
+from ._structured_costate import structured_costate
 
 DEFAULT_STEPS = 50
 """RK4 steps on `[t0, T]` of the forward roll-out and the backward co-state integration.

@@ -15,8 +15,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
 
-from .._solver._devices import device_mesh, map_over_devices
 from .._game import AbstractGame
+from .._solver._devices import device_mesh, map_over_devices
 from ._models import AbstractPolicyModel, model_count, require_intersection, stack_models
 from ._normalisation import DTYPE
 

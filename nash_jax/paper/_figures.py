@@ -32,10 +32,10 @@ from matplotlib.patches import Rectangle
 
 from .._game import AbstractGame
 from .._io import game_metadata, options_metadata
-from ._plot import _FIRST_COLORS, _FIRST_LABELS, passing_order
 from .._solver._solve import SolverOptions, solve
 from ..data._dataset import Dataset, _atomic_write, _npz_bytes, _plain
 from ..data._structure import fit_costate_structure
+from ._plot import _FIRST_COLORS, _FIRST_LABELS, passing_order
 
 SLICE_FORMAT = "nash_jax.fig2_slices/1"
 """The `format` tag of the slice cache."""
