@@ -7,7 +7,7 @@ discretisation").
 
 Per variant (`benchmarks/_variants.py`, the own-speed one left out: it solves state by
 state), `--n` Latin-hypercube states of its box solved with `solve`'s defaults at each
-`--steps` RK4 steps per segment (the search grid at 6, or half of it above 12); the finest
+`--steps` RK4 steps per segment, the grid refinement off (the search grid at 6, or half of it above 12); the finest
 is the reference. Per grid: the median and largest `discretisation_error`, the median and
 largest actual relative change of `V_1 + V_2` against the reference on the states where
 both find the same equilibrium (the sums within 2 % of each other), how many states the
@@ -33,8 +33,12 @@ SAME = 0.02
 
 
 def _options(steps: int) -> nash_jax.SolverOptions:
+    """`steps` per segment, fixed: the grid refinement (`discretisation_rtol`) is off, so
+    each grid's own error is measured."""
     search = 6 if steps <= 12 else steps // 2
-    return nash_jax.SolverOptions(steps_per_segment=steps, search_steps_per_segment=search)
+    return nash_jax.SolverOptions(
+        steps_per_segment=steps, search_steps_per_segment=search, discretisation_rtol=None
+    )
 
 
 def run_variant(variant, args) -> dict[str, Any]:

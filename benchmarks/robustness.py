@@ -2,7 +2,7 @@
 variants nobody tuned it for? (docs/BENCHMARKS.md, "Robustness of the search")
 
     python benchmarks/robustness.py [--n 64] [--seed 7] [--scipy-n 4] [--scipy-processes 2]
-        [--only NAME ...] [--reference OLD.json] [--out benchmarks/results/robustness.json]
+        [--only NAME ...] [--reference OLD.json ...] [--out benchmarks/results/robustness.json]
 
 For every variant of `benchmarks/_variants.py`'s catalogue (penalty sharpness gamma 5-40,
 per-player and shared penalties with theta (1, 1), (5, 5), (1, 5), target speeds 18,
@@ -22,12 +22,14 @@ relative to `max(|best|, 1)`, or lower), the worst and median excess of the miss
 for the defaults states/s, the single-start (not `confident`) % and distinct equilibria
 per state. Prints a table, writes the JSON and a PNG (`--out` with `.png`).
 
-`--reference OLD.json`: an earlier run of this script on the same `--n` and `--seed`
-(checked): its best known sums (2. and 3. do not depend on `solve`'s defaults) are reused
-and only the defaults are solved; the best known is the lower of the two per state. The
-exhaustive and scipy entries of the JSON are then the reference run's (its quality
-figures against its own best known), and the JSON names the reference run's command and
-source.
+`--reference OLD.json ...`: earlier runs of this script on the same `--n` and `--seed`
+(checked): their best known sums are reused and only the defaults are solved; the best
+known is the lowest of them all per state. The exhaustive and scipy entries of the JSON
+are then those of the last reference run holding the variant (its quality figures
+against its own best known), and the JSON names every reference run's command and
+source. The exhaustive search runs with `solve`'s options of its own run (e.g. before or
+after a change of the grid refinement): the lowest of several runs is the best known of
+all of them.
 """
 
 import argparse
@@ -188,24 +190,29 @@ def main() -> None:
     p.add_argument("--scipy-n", type=int, default=4)
     p.add_argument("--scipy-processes", type=int, default=2)
     p.add_argument("--only", nargs="*", default=None, help="variant names to run")
-    p.add_argument("--reference", type=Path, default=None,
-                   help="an earlier run's JSON (same --n, --seed) whose best known sums to reuse")
+    p.add_argument("--reference", type=Path, nargs="+", default=None,
+                   help="earlier runs' JSON (same --n, --seed) whose best known sums to reuse")
     p.add_argument("--out", type=Path, default=Path("benchmarks/results/robustness.json"))
     args = p.parse_args()
     variants = [v for v in _variants.CATALOGUE if not args.only or v.name in args.only]
     references, reference_run = {}, None
-    if args.reference is not None:
-        old = json.loads(args.reference.read_text())
+    for path in args.reference or ():
+        old = json.loads(path.read_text())
         ran = p.parse_args(old["command"].split()[2:])
         if (ran.n, ran.seed) != (args.n, args.seed):
-            p.error(f"--reference {args.reference} ran --n {ran.n} --seed {ran.seed}, "
+            p.error(f"--reference {path} ran --n {ran.n} --seed {ran.seed}, "
                     f"not --n {args.n} --seed {args.seed}")  # fmt: skip
-        references = {r["variant"]: r for r in old["variants"]}
-        missing = [v.name for v in variants if v.name not in references]
-        if missing:
-            p.error(f"--reference {args.reference} lacks the variant(s) {missing}")
-        reference_run = {"path": str(args.reference), "command": old["command"],
-                         "source": old["source"]}  # fmt: skip
+        for r in old["variants"]:
+            if r["variant"] in references:  # the lowest of the runs' best known sums
+                r = dict(r, best_known_totals=np.minimum(
+                    references[r["variant"]]["best_known_totals"], r["best_known_totals"]).tolist())  # fmt: skip
+            references[r["variant"]] = r
+        reference_run = (reference_run or []) + [
+            {"path": str(path), "command": old["command"], "source": old["source"]}
+        ]
+    missing = [v.name for v in variants if args.reference and v.name not in references]
+    if missing:
+        p.error(f"--reference {args.reference} lack(s) the variant(s) {missing}")
     run = _results.provenance("robustness.py")
     rows = []
     for v in variants:

@@ -59,6 +59,7 @@ from ._solver._shooting import (
     ShootingUnknowns as ShootingUnknowns,
 )
 from ._solver._solve import SolverOptions as SolverOptions, solve as solve
+from ._mpc import MPCResult as MPCResult, mpc_closed_loop as mpc_closed_loop
 from .games._intersection import (
     IntersectionGame as IntersectionGame,
     intersection as intersection,

@@ -54,12 +54,19 @@ class Equilibria(eqx.Module):
       a lower one, so such a state deserves a second look (more guesses, or a batch with
       more neighbouring states).
     - `discretisation_error (N,)`: an estimate of the relative error of `values` due to
-      the fixed RK4 grid (`SolverOptions.steps_per_segment`): the largest change of any
-      `V_i`, relative to `max(|V_i|, 1)`, when the returned solution's segments are
-      integrated again with half the step. NaN where unconverged. Above about `1e-3` the
-      grid does not resolve the game (e.g. a sharp collision penalty) and its equilibria
-      may be ranked wrongly: solve again with more `steps_per_segment` (docs/SOLVER.md,
+      the fixed RK4 grid (`steps_per_segment`): the largest change of any `V_i`, relative
+      to `max(|V_i|, 1)`, when the returned solution's segments are integrated again with
+      half the step. NaN where unconverged. Above about `1e-3` the grid does not resolve
+      the game (e.g. a sharp collision penalty) and its equilibria may be ranked wrongly;
+      `solve` refines the grid of such states (`SolverOptions.discretisation_rtol`), so a
+      state still above it had used up `SolverOptions.max_refinements` (docs/SOLVER.md,
       "Choosing the discretisation").
+    - `steps_per_segment (N,)`: the RK4 steps per shooting segment of the grid each
+      state's solution satisfies (`values`, `residual`): `SolverOptions.steps_per_segment`,
+      or a multiple of it where `solve` refined the grid. The trajectories are on the
+      grid of `SolverOptions.steps_per_segment` for every state (a refined solution at
+      every other, or every fourth, of its steps), so all states share `K`. 0 in files
+      written before it existed.
     - `ts (N, K)`: time grid over `[t0, T]` (every RK4 step).
     - `states (N, K, n)`, `costates (N, K, P, n)` (player `i`'s co-state on the joint state,
       SPEC.md's sign), `controls (N, K, m)` (`m = game.control_dim` entries).
@@ -85,6 +92,7 @@ class Equilibria(eqx.Module):
     distinct: Int[Array, " N"]
     confident: Bool[Array, " N"]
     discretisation_error: Float[Array, " N"]
+    steps_per_segment: Int[Array, " N"]
     guess_values: Float[Array, "N S P"]
     guess_converged: Bool[Array, "N S"]
     guess_residual: Float[Array, "N S"]

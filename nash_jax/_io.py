@@ -185,6 +185,8 @@ def load_equilibria(path: str | os.PathLike) -> tuple[Equilibria, dict[str, Any]
         arrays.update(_search_fields(arrays))  # written before they existed
     if "discretisation_error" not in arrays:  # not estimated before it existed
         arrays["discretisation_error"] = np.full(np.shape(arrays["converged"]), np.nan)
+    if "steps_per_segment" not in arrays:  # not recorded before it existed
+        arrays["steps_per_segment"] = np.zeros(np.shape(arrays["converged"]), dtype=np.int64)
     missing = [name for name in FIELDS if name not in arrays]
     if missing:
         raise ValueError(f"{path} lacks the Equilibria field(s) {missing}")
@@ -197,7 +199,7 @@ def load_equilibria(path: str | os.PathLike) -> tuple[Equilibria, dict[str, Any]
 SEARCH_FIELDS = ("distinct", "confident", "guess_status", "guess_source")
 """The `Equilibria` fields files of older versions lack; `load_equilibria` derives them."""
 
-_DERIVED = (*SEARCH_FIELDS, "discretisation_error")
+_DERIVED = (*SEARCH_FIELDS, "discretisation_error", "steps_per_segment")
 """Fields `load_equilibria` fills in where a file of an older version lacks them."""
 
 

@@ -15,7 +15,8 @@ from nash_jax.cli import main
 N = 4
 G = 7  # the intersection game's default guesses
 OPTIONS = nash_jax.SolverOptions()
-S = G + OPTIONS.neighbours * OPTIONS.neighbour_passes  # starts: the guesses, then warm ones
+# starts: the guesses, their branch completions, the neighbours' warm starts
+S = G * (1 + OPTIONS.branch_neighbours) + OPTIONS.neighbours * OPTIONS.neighbour_passes
 P, n = 2, 4
 
 
@@ -36,7 +37,7 @@ def test_solve_writes_all_fields(solved, capsys):
         "controls": (N, K, P), "guess_values": (N, S, P), "guess_converged": (N, S),
         "guess_residual": (N, S), "guess_iterations": (N, S), "guesses": (G, P),
         "distinct": (N,), "confident": (N,), "guess_status": (N, S), "guess_source": (N, S),
-        "discretisation_error": (N,),
+        "discretisation_error": (N,), "steps_per_segment": (N,),
     }  # fmt: skip
     assert set(FIELDS) <= set(shapes)
     for name, shape in shapes.items():
@@ -238,7 +239,7 @@ def _fake_figure_solve(game, x0, t0=0.0, **kwargs):
         guess_residual=np.zeros((N, 1)), guess_iterations=np.ones((N, 1), int),
         distinct=np.ones(N, int), confident=np.ones(N, bool),
         guess_status=np.zeros((N, 1), np.int8), guess_source=np.full((N, 1), -1),
-        discretisation_error=np.zeros(N),
+        discretisation_error=np.zeros(N), steps_per_segment=np.full(N, 10),
     )  # fmt: skip
 
 
@@ -299,6 +300,8 @@ def test_search_summary_counts_every_start(solved):
     assert f"converged {int(np.sum(status == 0))}," in text
     assert f"(not run {int(np.sum(status == 5))})" in text
     assert int(np.sum(status == 0)) == int(np.asarray(eq.guess_converged).sum())
+    # the paper's game: every solution on the default grid
+    assert f"RK4 steps per segment 10: {int(np.asarray(eq.converged).sum())}" in text
 
 
 def test_files_without_the_search_fields_load_with_them_derived(solved, tmp_path):
@@ -310,7 +313,7 @@ def test_files_without_the_search_fields_load_with_them_derived(solved, tmp_path
     old = tmp_path / "old.npz"
     with np.load(solved, allow_pickle=False) as data:
         np.savez(old, **{k: data[k] for k in data.files
-                         if k not in SEARCH_FIELDS + ("discretisation_error",)})
+                         if k not in SEARCH_FIELDS + ("discretisation_error", "steps_per_segment")})
     new, _ = load_equilibria(solved)
     eq, _ = load_equilibria(old)
     np.testing.assert_array_equal(eq.distinct, new.distinct)
@@ -319,6 +322,7 @@ def test_files_without_the_search_fields_load_with_them_derived(solved, tmp_path
         np.testing.assert_array_equal(eq.guess_status == s, new.guess_status == s)
     assert np.all(eq.guess_source == -1)
     assert np.all(np.isnan(eq.discretisation_error))  # not estimated then
+    assert np.all(eq.steps_per_segment == 0)  # not recorded then
     with np.load(solved, allow_pickle=False) as data:
         np.savez(old, **{k: data[k] for k in data.files if k != "distinct"})
     with pytest.raises(ValueError, match="distinct"):

@@ -60,6 +60,7 @@ def fake_solve(game, x0, t0=0.0, **kwargs):
         guess_iterations=np.ones((N, G), int), distinct=converged.astype(int),
         confident=converged, guess_status=np.zeros((N, G), np.int8),
         guess_source=np.full((N, G), -1), discretisation_error=np.where(converged, 0.0, np.nan),
+        steps_per_segment=np.full(N, 10),
     )  # fmt: skip
 
 

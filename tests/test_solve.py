@@ -41,7 +41,8 @@ BATCH = 4  # lanes per Newton round; N = 7 states is not a multiple of it either
 T = 3.0
 K = OPTIONS.num_segments * OPTIONS.steps_per_segment + 1  # every RK4 step on [t0, T]
 G = 7  # the game's default guesses (SPEC's seven, over all tiers)
-S = G + OPTIONS.neighbours * OPTIONS.neighbour_passes  # starts: the guesses, then warm ones
+# starts: the guesses, their branch completions, the neighbours' warm starts
+S = G * (1 + OPTIONS.branch_neighbours) + OPTIONS.neighbours * OPTIONS.neighbour_passes
 
 # (d1, v1, d2, v2) in SPEC's X0 = [15, 20] x [18, 25] per player.
 STATES = np.array(
@@ -263,6 +264,8 @@ def test_the_default_grid_resolves_the_default_game(eq) -> None:
 
     assert np.all(np.isfinite(eq.discretisation_error))
     assert np.all((eq.discretisation_error >= 0) & (eq.discretisation_error < DISCRETISATION_RTOL))
+    # so no state was solved again on a finer grid
+    assert np.all(eq.steps_per_segment == OPTIONS.steps_per_segment)
 
 
 def test_returned_residual_is_below_tolerance(eq) -> None:
@@ -423,6 +426,31 @@ def test_single_state_input_gives_a_batch_of_one(restart) -> None:
     assert np.all(rs.guess_source == -1)
 
 
+def test_a_failed_guess_is_completed_from_its_nearest_success(eq) -> None:
+    """Branch completion: for every (state, guess) that ran and failed, the guess's first
+    completion column ran, seeded (`guess_source`) by the nearest state of the batch
+    (among `BRANCH_CANDIDATES`, same `t0`) whose start from that guess converged; every
+    other completion column did not run and names no source."""
+    from nash_jax._solver._solve import BRANCH_CANDIDATES, _nearest_states
+
+    b = OPTIONS.branch_neighbours
+    assert b == 1
+    status, ok, source = eq.guess_status[:, :G], eq.guess_converged[:, :G], eq.guess_source
+    near = _nearest_states(STATES, T0, BRANCH_CANDIDATES)
+    completions = 0
+    for i in range(len(STATES)):
+        for c in range(G):
+            col = G + c
+            donors = [j for j in near[i] if j >= 0 and ok[j, c]]
+            if status[i, c] != nash_jax.GuessStatus.NOT_RUN and not ok[i, c] and donors:
+                assert source[i, col] == donors[0], (i, c)
+                assert eq.guess_status[i, col] != nash_jax.GuessStatus.NOT_RUN
+                completions += 1
+            else:
+                assert source[i, col] == -1 and eq.guess_status[i, col] == nash_jax.GuessStatus.NOT_RUN
+    assert completions > 0  # the hand-picked states have failed guesses to complete
+
+
 def test_nearest_states_share_t0_and_exclude_themselves() -> None:
     """`_nearest_states`: the k nearest other states by range-scaled distance among those
     with the same t0; -1 where a t0 group has fewer; repeated states still exclude
@@ -485,9 +513,10 @@ def test_a_sharp_penalty_is_reached_by_continuation() -> None:
     leave these two states unsolved."""
     sharp = nash_jax.intersection(gamma=40.0)
     states = np.array([[15.99, 20.89, 15.04, 22.44], [15.27, 24.6, 15.14, 24.57]])
-    eq = _numpy(nash_jax.solve(sharp, states, options=OPTIONS, batch_size=BATCH))
+    coarse = dataclasses.replace(OPTIONS, discretisation_rtol=None)  # no grid refinement
+    eq = _numpy(nash_jax.solve(sharp, states, options=coarse, batch_size=BATCH))
     assert eq.converged.all() and np.all(eq.residual < TOL)
-    direct = nash_jax.SolverOptions(continuation=False)
+    direct = dataclasses.replace(coarse, continuation=False)
     cold = _numpy(nash_jax.solve(sharp, states, options=direct, batch_size=BATCH))
     assert not cold.converged.any()
     # the 10-step grid does not resolve a penalty 1/40 m wide, and says so: its estimate
@@ -496,12 +525,41 @@ def test_a_sharp_penalty_is_reached_by_continuation() -> None:
     from nash_jax._solver._solve import DISCRETISATION_RTOL
 
     assert np.all(eq.discretisation_error > DISCRETISATION_RTOL)
-    fine = dataclasses.replace(OPTIONS, steps_per_segment=40, search_steps_per_segment=20)
+    assert np.all(eq.steps_per_segment == 10)
+    fine = dataclasses.replace(coarse, steps_per_segment=40, search_steps_per_segment=20)
     resolved = _numpy(nash_jax.solve(sharp, states, options=fine, batch_size=BATCH))
     assert resolved.converged.all()
     assert np.all(resolved.discretisation_error < DISCRETISATION_RTOL / 10)
     change = np.max(np.abs(eq.values - resolved.values) / np.abs(resolved.values), axis=1)
     assert np.all((eq.discretisation_error > change / 2.5) & (eq.discretisation_error < 2.5 * change))
+
+
+def test_a_grid_too_coarse_for_the_game_is_refined() -> None:
+    """By default (`SolverOptions.discretisation_rtol`) a state whose estimate is above
+    `DISCRETISATION_RTOL` is solved again on a grid with twice the RK4 steps, from its
+    converged starts, until the estimate is below it: on the sharp penalty the returned
+    solutions satisfy a finer grid (`steps_per_segment`), at the default grid's points,
+    their residuals below tol there, and their sums are as good as the searches run
+    directly on a grid four times finer (within the tolerance, or lower)."""
+    from nash_jax._solver._solve import DISCRETISATION_RTOL
+
+    sharp = nash_jax.intersection(gamma=40.0)
+    states = np.array([[15.99, 20.89, 15.04, 22.44], [15.27, 24.6, 15.14, 24.57]])
+    eq = _numpy(nash_jax.solve(sharp, states, options=OPTIONS, batch_size=BATCH))
+    assert eq.converged.all() and np.all(eq.residual < TOL)
+    assert np.all(np.isin(eq.steps_per_segment, (20, 40)))
+    assert np.all(eq.discretisation_error < DISCRETISATION_RTOL)
+    K = OPTIONS.num_segments * OPTIONS.steps_per_segment + 1
+    assert eq.ts.shape == (2, K) and eq.states.shape == (2, K, 4)
+    np.testing.assert_allclose(eq.states[:, 0], states)
+    fine = dataclasses.replace(OPTIONS, steps_per_segment=40, search_steps_per_segment=20)
+    resolved = _numpy(nash_jax.solve(sharp, states, options=fine, batch_size=BATCH))
+    ours, theirs = eq.values.sum(axis=1), resolved.values.sum(axis=1)
+    assert np.all(ours <= theirs + DISCRETISATION_RTOL * np.abs(theirs))
+    # one doubling at most
+    once = dataclasses.replace(OPTIONS, max_refinements=1)
+    eq1 = _numpy(nash_jax.solve(sharp, states, options=once, batch_size=BATCH))
+    assert np.all(eq1.steps_per_segment == 20)
 
 
 # ---------------------------------------------------------------------------------------
@@ -666,7 +724,8 @@ def test_no_converged_guess_gives_nan_not_a_value(one_iteration) -> None:
     exactly 1 iteration, and the kept trajectory (guess of the smallest residual) starts at
     x0 and has a residual above tol. Custom guesses set G = 3."""
     eq = one_iteration["default"]
-    warm = ONE_ITERATION.neighbours * ONE_ITERATION.neighbour_passes
+    # the warm-start columns (branch completions of each of the 3 guesses, neighbours): none run
+    warm = 3 * ONE_ITERATION.branch_neighbours + ONE_ITERATION.neighbours * ONE_ITERATION.neighbour_passes
     assert eq.values.shape == (1, 2) and eq.guess_values.shape == (1, 3 + warm, 2)
     assert not eq.converged[0]
     assert np.all(np.isnan(eq.values))
@@ -782,6 +841,9 @@ def test_x0_shape_error_reports_the_given_shape(game) -> None:
         (dict(backtracking=(1.0, 0.0)), "backtracking"),
         (dict(tol=0.0), "tol"),
         (dict(tol=float("nan")), "tol"),
+        (dict(discretisation_rtol=0.0), "discretisation_rtol"),
+        (dict(discretisation_rtol=float("nan")), "discretisation_rtol"),
+        (dict(max_refinements=-1), "max_refinements"),
     ],
 )
 def test_invalid_solver_options_raise_naming_the_field(kwargs, field) -> None:

@@ -20,6 +20,18 @@ from ._newton import ShootingNewton, map_packed, newton_block, newton_steps
 from ._shooting import MultipleShooting, ShootingUnknowns
 
 
+BRANCH_CANDIDATES = 8
+"""Nearest states of the batch among which branch completion (`SolverOptions.
+branch_neighbours`) looks for ones whose start from a guess converged."""
+
+
+DISCRETISATION_RTOL = 1e-3
+"""`Equilibria.discretisation_error` above which the RK4 grid counts as too coarse for the
+game: `solve` refines it there by default (`SolverOptions.discretisation_rtol`) and
+`nash-jax solve` prints the count of states still above it. It is the size of the
+differences by which the benchmarks rank one equilibrium as better than another."""
+
+
 class SolverOptions(eqx.Module):
     """Numerical settings of `solve` (all static: changing one recompiles).
 
@@ -63,6 +75,21 @@ class SolverOptions(eqx.Module):
     - `continuation`: run the guesses on the easiest of `game.continuation()` and carry
       every converged start through the others to the game (e.g. the intersection game's
       penalty sharpness, from `gamma = 5` up); `False` solves the game directly.
+    - `branch_neighbours`: branch completion, after the guesses (and the continuation):
+      a guess that ran for a state and did not converge is started again from the roots
+      the same guess reached from up to `branch_neighbours` of the state's nearest states
+      (of `BRANCH_CANDIDATES`, same `t0`) where it converged. A guess stands for a kind
+      of equilibrium (for the intersection game, which player goes first); where it fails
+      for a state, the same kind found next door is the closest start to it. Each
+      guess adds `branch_neighbours` columns to the `guess_*` outputs; `0` turns it off.
+    - `discretisation_rtol`, `max_refinements`: a state whose returned solution's
+      `Equilibria.discretisation_error` is above `discretisation_rtol` (the grid does not
+      resolve the game, e.g. a sharp collision penalty) is solved again on a grid with
+      twice the RK4 steps per segment, every converged start of it warm-started from its
+      root on the coarser grid and the lowest of them kept, up to `max_refinements`
+      doublings; `Equilibria.steps_per_segment` says which grid each state's solution
+      satisfies. `None` turns this off (every state on `steps_per_segment`). Each finer
+      grid compiles its own programs on first use.
     """
 
     num_segments: int = eqx.field(static=True, default=30)
@@ -82,6 +109,9 @@ class SolverOptions(eqx.Module):
     neighbours: int = eqx.field(static=True, default=4)
     neighbour_passes: int = eqx.field(static=True, default=2)
     continuation: bool = eqx.field(static=True, default=True)
+    branch_neighbours: int = eqx.field(static=True, default=1)
+    discretisation_rtol: float | None = eqx.field(static=True, default=DISCRETISATION_RTOL)
+    max_refinements: int = eqx.field(static=True, default=2)
 
     def __check_init__(self):
         if self.num_segments < 1 or self.steps_per_segment < 1:
@@ -112,7 +142,13 @@ class SolverOptions(eqx.Module):
             )
         if not self.stall_factor > 1:
             raise ValueError(f"SolverOptions: `stall_factor` must be > 1, got {self.stall_factor}")
-        for name in ("min_converged", "neighbours", "neighbour_passes"):
+        if self.discretisation_rtol is not None and not self.discretisation_rtol > 0:
+            raise ValueError(
+                "SolverOptions: `discretisation_rtol` must be None or > 0, got "
+                f"{self.discretisation_rtol!r}"
+            )
+        for name in ("min_converged", "neighbours", "neighbour_passes", "branch_neighbours",
+                     "max_refinements"):  # fmt: skip
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 0:
                 raise ValueError(f"SolverOptions: `{name}` must be an integer >= 0, got {value!r}")
@@ -506,8 +542,11 @@ def solve(
     start with the lowest `sum_i V_i` is kept. The starts (docs/SOLVER.md, "The search"):
     the guesses, in tiers, on the easiest game of `game.continuation()`, every converged
     one carried through the continuation to `game` before the next tier is decided on;
-    then, for states still unsolved, the equilibria of their nearest states. Warm starts
-    run Newton on the returned grid directly. Enables float64 (`jax_enable_x64`).
+    then, for every guess that failed for a state, the roots the same guess reached from
+    its nearest states (branch completion); then, for states still unsolved, the
+    equilibria of their nearest states; last, a finer grid for the states the returned
+    one does not resolve. The other warm starts run Newton on the returned grid directly.
+    Enables float64 (`jax_enable_x64`).
 
     **Arguments:**
     - `game`: the game, e.g. `nash_jax.intersection()`.
@@ -518,7 +557,8 @@ def solve(
       tiers: a later tier runs only for the states with fewer than
       `options.min_converged` converged starts. Default `game.guess_controls()`. The
       `guess_*` outputs index the tiers' rows in order, then `warm_start`'s column (if
-      given), then the neighbours' warm starts; starts never run have
+      given), then `options.branch_neighbours` branch completions per guess (guess by
+      guess), then the neighbours' warm starts; starts never run have
       `guess_iterations == 0` and `GuessStatus.NOT_RUN`.
     - `warm_start`: optional trajectories to start from, one per state: anything with
       `ts (N, K)`, `states (N, K, n)` and `costates (N, K, P, n)` (an `Equilibria`, a
@@ -566,8 +606,11 @@ def solve(
     N, G = x0.shape[0], guesses.shape[0]
     k = options.neighbours
     warm = warm_start is not None
-    NB = G + warm  # the first neighbour column; column G is the warm start, if any
-    S = NB + k * options.neighbour_passes  # starts per state: guesses, warm start, neighbours
+    b = options.branch_neighbours
+    BC = G + warm  # the first branch-completion column; column G is the warm start, if any
+    NB = BC + G * b  # the first neighbour column
+    # starts per state: guesses, warm start, branch completions, neighbours
+    S = NB + k * options.neighbour_passes
     # slots: enough for the first tier; later (smaller) stages queue through them
     slots = _bucket(N * tiers[0].shape[0], batch_size)
     mesh = device_mesh()
@@ -642,7 +685,24 @@ def solve(
             lanes = lanes[starts.ok.reshape(-1)[lanes]]
             if lanes.size:
                 run(level, lanes, _take(starts.y, lanes), warm=True)
-    # 3. warm starts from the equilibria of the nearest states, for the states that still
+    # 3. branch completion: a cold start that ran and failed is started again from the
+    # roots its guess reached from the nearest states where it converged
+    if b and N > 1:
+        src = _nearest_states(x0, t0, BRANCH_CANDIDATES)
+        failed = (starts.status[:, :G] != GuessStatus.NOT_RUN) & ~starts.ok[:, :G]
+        # (state, guess, candidate): the candidate's start from that guess converged
+        donor_ok = starts.ok[np.maximum(src, 0)[:, None, :], np.arange(G)[None, :, None]]
+        has = (src[:, None, :] >= 0) & donor_ok & failed[:, :, None]
+        rank = np.cumsum(has, axis=2) - 1  # the candidates' order among the usable ones
+        i, c, j = np.nonzero(has & (rank < b))
+        if i.size:
+            cols = BC + c * b + rank[i, c, j]
+            starts.source[i, cols] = src[i, j]
+            # searched like the cold starts, on the coarser grid then refined: a
+            # neighbour's root is a start, not a root of this state's system (measured:
+            # the same results as on the returned grid, at 6/10 of an iteration's cost)
+            run(game, i * S + cols, _take(starts.y, src[i, j] * S + c))
+    # 4. warm starts from the equilibria of the nearest states, for the states that still
     # have fewer than `min_converged` converged starts, while that solves or improves any
     if k and N > 1 and np.any(starts.ok.sum(axis=1) < options.min_converged):
         src = _nearest_states(x0, t0, k)
@@ -666,11 +726,47 @@ def solve(
     best, total = starts.best()
     converged = np.isfinite(total)
     best = np.where(converged, best, np.argmin(starts.residual, axis=1))
-    y_best = _take(starts.y, np.arange(N) * S + best)
-    ts, states, costates, controls, dense_values, res, discretisation = _map_batches(
-        lambda a, b, c: _dense(game, options, active, mesh, a, b, c),
-        _round_up(min(slots, _bucket(N, batch_size)), mesh), mesh, x0, t0, y_best,
-    )  # fmt: skip
+
+    def dense(opts, rows):
+        """The winners of the states `rows` on `opts`' grid, at the returned grid's points
+        (every `opts.steps_per_segment // options.steps_per_segment`-th RK4 step)."""
+        y_best = _take(starts.y, rows * S + best[rows])
+        out = _map_batches(
+            lambda a, b, c: _dense(game, opts, active, mesh, a, b, c),
+            _round_up(min(slots, _bucket(rows.size, batch_size)), mesh), mesh,
+            x0[rows], t0[rows], y_best,
+        )  # fmt: skip
+        every = opts.steps_per_segment // options.steps_per_segment
+        return tuple(a[:, ::every] for a in out[:4]) + tuple(out[4:])
+
+    outputs = list(dense(options, np.arange(N)))
+    steps = np.full(N, options.steps_per_segment)
+    # 5. a finer grid where the returned one does not resolve the game: every converged
+    # start of such a state warm-started there; a state none of whose starts converges
+    # on the finer grid keeps the coarser one (its `discretisation_error` says so)
+    for r in range(1, options.max_refinements + 1) if options.discretisation_rtol else ():
+        error = outputs[6]
+        flagged = converged & (steps == options.steps_per_segment * 2 ** (r - 1))
+        with np.errstate(invalid="ignore"):
+            flagged &= error > options.discretisation_rtol
+        lanes = (np.flatnonzero(flagged)[:, None] * S + np.arange(S)).reshape(-1)
+        lanes = lanes[starts.ok.reshape(-1)[lanes]]
+        if lanes.size == 0:
+            break
+        finer = dataclasses.replace(fine, steps_per_segment=options.steps_per_segment * 2**r)
+        y, v, res, its, status, ok = newton(game, finer, lanes // S, _take(starts.y, lanes))
+        kept = np.zeros(N, bool)
+        np.logical_or.at(kept, lanes // S, ok)
+        keep = np.flatnonzero(kept[lanes // S])
+        starts.record(lanes[keep], _take(y, keep), v[keep], res[keep], its[keep], status[keep], ok[keep])
+        rows = np.flatnonzero(kept)
+        if rows.size == 0:
+            break
+        steps[rows] = finer.steps_per_segment
+        best[rows] = starts.best()[0][rows]
+        for whole, refined in zip(outputs, dense(finer, rows)):
+            whole[rows] = refined
+    ts, states, costates, controls, dense_values, res, discretisation = outputs
     # the full system must hold too (this also guards the active-component detection)
     converged = converged & (res < options.tol)
     distinct, confident = search_diagnostics(starts.ok, starts.values, converged)
@@ -690,6 +786,7 @@ def solve(
         distinct=distinct,
         confident=confident,
         discretisation_error=np.where(converged, discretisation, np.nan),
+        steps_per_segment=steps,
         guess_values=np.where(starts.ok[..., None], starts.values, np.nan),
         guess_converged=starts.ok,
         guess_residual=starts.residual,
@@ -703,12 +800,6 @@ def solve(
 DISTINCT_RTOL = 1e-6
 """Two converged starts of a state found the same equilibrium when their `V_1 + ... + V_P`
 agree to this relative tolerance (their residuals are far below it)."""
-
-
-DISCRETISATION_RTOL = 1e-3
-"""`Equilibria.discretisation_error` above which the RK4 grid is reported as too coarse
-for the game (`nash-jax solve` prints the count): the size of the differences by which
-the benchmarks rank one equilibrium as better than another."""
 
 
 class _Starts:

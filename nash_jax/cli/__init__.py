@@ -329,8 +329,10 @@ def _draw(eq, out: Path, *, game=None, zone=None, color_by: str = "first", guess
 
 
 def search_summary(eq) -> str:
-    """Two lines on how the search went: converged states found by a single start (not
-    `confident`), distinct equilibria per state, and every start's `GuessStatus`."""
+    """Three lines on how the search went: converged states found by a single start (not
+    `confident`), distinct equilibria per state, every start's `GuessStatus`, and the
+    grid: states whose values' grid error is above `DISCRETISATION_RTOL`, and how many
+    states' solutions are on each RK4 grid (`Equilibria.steps_per_segment`)."""
     from .._equilibria import GuessStatus
     from .._solver._solve import DISCRETISATION_RTOL
 
@@ -344,11 +346,17 @@ def search_summary(eq) -> str:
     mean = f"{distinct.mean():.2f}" if distinct.size else "n/a"
     error = np.asarray(eq.discretisation_error)[converged]
     coarse = int(np.sum(error > DISCRETISATION_RTOL))
+    steps = np.asarray(eq.steps_per_segment)[converged]
     grid = f"RK4 grid error of the values above {DISCRETISATION_RTOL:g}: {coarse}"
     if error.size and np.any(np.isfinite(error)):
         grid += f" (largest {np.nanmax(error):.1e})"
+    if steps.size:
+        grid += f"; RK4 steps per segment {', '.join(f'{k}: {int(np.sum(steps == k))}' for k in np.unique(steps))}"
     if coarse:
-        grid += "; solve again with a larger SolverOptions.steps_per_segment"
+        grid += (
+            "; still too coarse after SolverOptions.max_refinements doublings: raise it or "
+            "SolverOptions.steps_per_segment"
+        )
     return (
         f"single-start (not confident): {doubtful}; distinct equilibria per converged state: "
         f"mean {mean}, max {int(distinct.max()) if distinct.size else 0}\n"
