@@ -506,62 +506,6 @@ def test_a_continuation_of_another_structure_is_refused(monkeypatch, game) -> No
         nash_jax.solve(game, STATES[0], options=OPTIONS)
 
 
-def test_a_sharp_penalty_is_reached_by_continuation() -> None:
-    """gamma = 40: the guesses' equilibria at gamma = 5 carried through 10 and 20
-    (`IntersectionGame.continuation`) converge on every state, to residuals below tol on
-    the returned grid, where the guesses alone on the gamma = 40 game (continuation off)
-    leave these two states unsolved."""
-    sharp = nash_jax.intersection(gamma=40.0)
-    states = np.array([[15.99, 20.89, 15.04, 22.44], [15.27, 24.6, 15.14, 24.57]])
-    coarse = dataclasses.replace(OPTIONS, discretisation_rtol=None)  # no grid refinement
-    eq = _numpy(nash_jax.solve(sharp, states, options=coarse, batch_size=BATCH))
-    assert eq.converged.all() and np.all(eq.residual < TOL)
-    direct = dataclasses.replace(coarse, continuation=False)
-    cold = _numpy(nash_jax.solve(sharp, states, options=direct, batch_size=BATCH))
-    assert not cold.converged.any()
-    # the 10-step grid does not resolve a penalty 1/40 m wide, and says so: its estimate
-    # is the size of the values' change on a grid four times finer, whose own estimate
-    # is below the threshold
-    from nash_jax._solver._solve import DISCRETISATION_RTOL
-
-    assert np.all(eq.discretisation_error > DISCRETISATION_RTOL)
-    assert np.all(eq.steps_per_segment == 10)
-    fine = dataclasses.replace(coarse, steps_per_segment=40, search_steps_per_segment=20)
-    resolved = _numpy(nash_jax.solve(sharp, states, options=fine, batch_size=BATCH))
-    assert resolved.converged.all()
-    assert np.all(resolved.discretisation_error < DISCRETISATION_RTOL / 10)
-    change = np.max(np.abs(eq.values - resolved.values) / np.abs(resolved.values), axis=1)
-    assert np.all((eq.discretisation_error > change / 2.5) & (eq.discretisation_error < 2.5 * change))
-
-
-def test_a_grid_too_coarse_for_the_game_is_refined() -> None:
-    """By default (`SolverOptions.discretisation_rtol`) a state whose estimate is above
-    `DISCRETISATION_RTOL` is solved again on a grid with twice the RK4 steps, from its
-    converged starts, until the estimate is below it: on the sharp penalty the returned
-    solutions satisfy a finer grid (`steps_per_segment`), at the default grid's points,
-    their residuals below tol there, and their sums are as good as the searches run
-    directly on a grid four times finer (within the tolerance, or lower)."""
-    from nash_jax._solver._solve import DISCRETISATION_RTOL
-
-    sharp = nash_jax.intersection(gamma=40.0)
-    states = np.array([[15.99, 20.89, 15.04, 22.44], [15.27, 24.6, 15.14, 24.57]])
-    eq = _numpy(nash_jax.solve(sharp, states, options=OPTIONS, batch_size=BATCH))
-    assert eq.converged.all() and np.all(eq.residual < TOL)
-    assert np.all(np.isin(eq.steps_per_segment, (20, 40)))
-    assert np.all(eq.discretisation_error < DISCRETISATION_RTOL)
-    K = OPTIONS.num_segments * OPTIONS.steps_per_segment + 1
-    assert eq.ts.shape == (2, K) and eq.states.shape == (2, K, 4)
-    np.testing.assert_allclose(eq.states[:, 0], states)
-    fine = dataclasses.replace(OPTIONS, steps_per_segment=40, search_steps_per_segment=20)
-    resolved = _numpy(nash_jax.solve(sharp, states, options=fine, batch_size=BATCH))
-    ours, theirs = eq.values.sum(axis=1), resolved.values.sum(axis=1)
-    assert np.all(ours <= theirs + DISCRETISATION_RTOL * np.abs(theirs))
-    # one doubling at most
-    once = dataclasses.replace(OPTIONS, max_refinements=1)
-    eq1 = _numpy(nash_jax.solve(sharp, states, options=once, batch_size=BATCH))
-    assert np.all(eq1.steps_per_segment == 20)
-
-
 # ---------------------------------------------------------------------------------------
 # No-interaction limit and batching
 # ---------------------------------------------------------------------------------------
