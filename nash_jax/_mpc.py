@@ -12,6 +12,7 @@ for a state whose warm start does not converge.
 import dataclasses
 from collections.abc import Callable
 
+import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -19,7 +20,8 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from ._game import AbstractCollisionGame, AbstractGame, check_game
-from ._solver._solve import SolverOptions, solve
+from ._solver._integrate import RK4, integrate_fixed
+from ._solver._solve import SolverOptions, interpolate_rows, solve
 from ._x64 import enable_x64, float64_game
 
 
@@ -58,21 +60,13 @@ def _plant(game, x, u, dt, steps: int):
     """Each state carried over one period under its held control by `steps` RK4 steps,
     with the players' running losses integrated alongside: `(x_next, cost)`."""
 
-    def field(z, u):
+    def field(t, z, u):
         x = z[: game.state_dim]
         return jnp.concatenate([game.dynamics(x, u), game.running_loss(x, u)])
 
     def one(x, u):
-        h = dt / steps
-
-        def step(_, z):
-            k1 = field(z, u)
-            k2 = field(z + 0.5 * h * k1, u)
-            k3 = field(z + 0.5 * h * k2, u)
-            k4 = field(z + h * k3, u)
-            return z + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-
-        z = jax.lax.fori_loop(0, steps, step, jnp.concatenate([x, jnp.zeros(game.n_players, x.dtype)]))
+        z0 = jnp.concatenate([x, jnp.zeros(game.n_players, x.dtype)])
+        z = integrate_fixed(diffrax.ODETerm(field), RK4(), z0, jnp.zeros_like(dt), dt, steps, u)
         return z[: game.state_dim], z[game.state_dim :]
 
     return jax.vmap(one)(x, u)
@@ -90,12 +84,8 @@ def _collided(game, states):
 
 def _control_at(plan, t: float) -> np.ndarray:
     """Each state's planned control at time `t` (linear interpolation on its own grid)."""
-    ts, u = np.asarray(plan.ts), np.asarray(plan.controls)
-    i = np.clip(np.sum(ts <= t, axis=1) - 1, 0, ts.shape[1] - 2)
-    lo, hi = np.take_along_axis(ts, i[:, None], 1)[:, 0], np.take_along_axis(ts, i[:, None] + 1, 1)[:, 0]
-    w = np.clip((t - lo) / np.maximum(hi - lo, 1e-300), 0.0, 1.0)[:, None]
-    rows = np.arange(ts.shape[0])
-    return (1 - w) * u[rows, i] + w * u[rows, i + 1]
+    ts = np.asarray(plan.ts)
+    return interpolate_rows(ts, np.asarray(plan.controls), np.full((ts.shape[0], 1), t))[:, 0]
 
 
 @dataclasses.dataclass

@@ -856,6 +856,20 @@ def search_diagnostics(guess_converged, guess_values, converged):
     return distinct, converged & (ok.sum(axis=1) >= 2)
 
 
+def interpolate_rows(ts: np.ndarray, z: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Each row's values `z (N, K, d)` on its own increasing times `ts (N, K)`, linearly
+    interpolated at its times `t (N, J)` and clamped at the ends: `(N, J, d)` (on the
+    host; a row with a non-finite entry gives non-finite values)."""
+    K = ts.shape[1]
+    i = np.clip(np.sum(ts[:, None, :] <= t[:, :, None], axis=-1) - 1, 0, K - 2)
+    t_lo, t_hi = np.take_along_axis(ts, i, 1), np.take_along_axis(ts, i + 1, 1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        w = np.clip((t - t_lo) / (t_hi - t_lo), 0.0, 1.0)[..., None]
+    z_lo = np.take_along_axis(z, i[..., None], 1)
+    z_hi = np.take_along_axis(z, (i + 1)[..., None], 1)
+    return (1.0 - w) * z_lo + w * z_hi
+
+
 def _warm_unknowns(game, options: SolverOptions, active, x0, t0, warm):
     """The (active) shooting unknowns of `warm`'s trajectories at each state's segment
     starts, and which states have them (every entry finite)."""
@@ -877,14 +891,7 @@ def _warm_unknowns(game, options: SolverOptions, active, x0, t0, warm):
     h = (float(game.horizon) - t0) / M
     tj = t0[:, None] + h[:, None] * np.arange(M)  # (N, M) segment starts
     z = np.concatenate([states, costates.reshape(N, K, P * n)], axis=-1)
-    # linear interpolation in each state's own (increasing) times, clamped at the ends
-    i = np.clip(np.sum(ts[:, None, :] <= tj[:, :, None], axis=-1) - 1, 0, K - 2)
-    t_lo, t_hi = np.take_along_axis(ts, i, 1), np.take_along_axis(ts, i + 1, 1)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        w = np.clip((tj - t_lo) / (t_hi - t_lo), 0.0, 1.0)[..., None]
-    z_lo = np.take_along_axis(z, i[..., None], 1)
-    z_hi = np.take_along_axis(z, (i + 1)[..., None], 1)
-    zj = (1.0 - w) * z_lo + w * z_hi  # (N, M, n + P n)
+    zj = interpolate_rows(ts, z, tj)  # (N, M, n + P n)
     given = np.all(np.isfinite(ts), axis=1) & np.all(np.isfinite(z), axis=(1, 2))
     zj = np.where(given[:, None, None], zj, 0.0)
     shooting = options.shooting(game, active)
