@@ -59,6 +59,7 @@ from ._solver._shooting import (
     ShootingUnknowns as ShootingUnknowns,
 )
 from ._solver._solve import SolverOptions as SolverOptions, solve as solve
+from ._solver._warm_starts import WarmStart as WarmStart, nearest_warm_starts as nearest_warm_starts
 from ._mpc import MPCResult as MPCResult, mpc_closed_loop as mpc_closed_loop
 from .games._intersection import (
     IntersectionGame as IntersectionGame,

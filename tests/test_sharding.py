@@ -26,7 +26,11 @@ ROOT = Path(__file__).resolve().parents[1]
 STATES = np.array([(15.0, 25.0, 20.0, 18.0), (19.5, 23.5, 15.5, 18.5), (16.14, 18.98, 17.1, 18.17)])
 T0 = np.array([0.0, 0.5, 0.0])  # one state played from t0 = 0.5
 BATCH = 3  # lanes per round; on two devices rounded up to 4 (two per device)
-OPTIONS = dict(num_segments=4, steps_per_segment=5, max_iterations=20, backtracking=(1.0, 0.5))
+# discretisation_rtol None: on this coarse grid every state would be refined twice (to 10
+# and 20 steps), compiling each program twice more per process for the same functions on
+# finer grids (tests/test_grid_refinement.py tests the refinement)
+OPTIONS = dict(num_segments=4, steps_per_segment=5, max_iterations=20, backtracking=(1.0, 0.5),
+               discretisation_rtol=None)  # fmt: skip
 
 SCRIPT = """
 import json, sys

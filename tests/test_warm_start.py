@@ -3,6 +3,7 @@ where that fails (issue: warm-started solves; docs/SOLVER.md, "Warm starts")."""
 
 from __future__ import annotations
 
+import equinox as eqx
 import jax
 import numpy as np
 import pytest
@@ -52,7 +53,6 @@ def test_a_receding_horizon_step_follows_the_equilibrium_from_the_shifted_trajec
 def test_states_without_a_warm_start_fall_back_to_the_guesses(game, cold) -> None:
     states = cold.states.copy()
     states[1, 3, 0] = np.nan  # no warm start for state 1
-    import equinox as eqx
 
     partial = eqx.tree_at(lambda e: e.states, cold, states)
     eq = jax.tree.map(np.asarray, nash_jax.solve(game, X0, warm_start=partial))
@@ -74,3 +74,105 @@ def test_a_warm_start_without_one_trajectory_per_state_is_refused(game, cold, wa
     }[warm]
     with pytest.raises(ValueError, match="warm_start"):
         nash_jax.solve(game, X0, warm_start=warm)
+
+
+SHIFT = np.array([0.3, -0.2, 0.2, 0.15])  # fresh states next to X0
+
+
+@pytest.fixture(scope="module")
+def cold_shifted(game):
+    return jax.tree.map(np.asarray, nash_jax.solve(game, X0 + SHIFT))
+
+
+def _found_by(totals, eq) -> np.ndarray:
+    """Per state, whether its sum `totals` is one a converged start of `eq` reached."""
+    found = np.where(eq.guess_converged, eq.guess_values.sum(-1), np.nan)
+    return np.any(np.abs(found - totals[:, None]) <= 1e-8 * np.abs(totals[:, None]), axis=1)
+
+
+def test_a_neighbours_solution_is_a_start_that_reaches_its_kind_of_equilibrium(game, cold, cold_shifted) -> None:
+    """Warm-started from the solutions of states next to them (trajectories that do not
+    pass through the states: searched on the coarser grid, with full steps, then
+    refined), fresh states converge in a few iterations, without the tiers, to an
+    equilibrium the cold search finds too: the cold search's choice where the
+    neighbour's equilibrium is of the same kind (won from the same guess), the
+    neighbour's kind where it is not (the equilibrium is followed, not compared)."""
+    G = sum(len(t) for t in game.guess_controls())
+    eq = jax.tree.map(np.asarray, nash_jax.solve(game, X0 + SHIFT, warm_start=cold))
+    assert eq.converged.all() and np.all(eq.guess == G)
+    assert np.all(eq.guess_status[:, :G] == GuessStatus.NOT_RUN)
+    assert np.all(eq.guess_iterations[:, G] <= nash_jax.SolverOptions().warm_start_iterations)
+    assert np.all(eq.residual < nash_jax.SolverOptions().tol)
+    totals = eq.values.sum(1)
+    assert _found_by(totals, cold_shifted).all()
+    same = cold.guess == cold_shifted.guess
+    assert same.sum() >= 2
+    np.testing.assert_allclose(eq.values[same], cold_shifted.values[same], rtol=1e-8)
+
+
+def test_several_warm_starts_keep_the_lowest_and_a_slow_one_runs_the_tiers(game, cold, cold_shifted) -> None:
+    """Two sets of warm starts are columns G and G + 1; the lower converged one is kept.
+    A warm start that needed more than `warm_start_iterations` does not stand for its
+    state: the tiers run and the lowest of all starts is kept."""
+    G = sum(len(t) for t in game.guess_controls())
+    other = jax.tree.map(lambda a: a[::-1], cold)  # every state from a far state's solution
+    eq = jax.tree.map(np.asarray, nash_jax.solve(game, X0 + SHIFT, warm_start=[other, cold]))
+    assert eq.converged.all()
+    totals = np.where(eq.guess_converged[:, G:G + 2], eq.guess_values[:, G:G + 2].sum(-1), np.inf)
+    assert np.all(np.isfinite(totals[:, 1]))
+    trusted = eq.guess_status[:, 0] == GuessStatus.NOT_RUN  # a warm start stood for the state
+    assert trusted.any()
+    np.testing.assert_allclose(eq.values[trusted].sum(1), totals[trusted].min(1), rtol=1e-12)
+    assert _found_by(eq.values.sum(1), cold_shifted).all()
+    strict = nash_jax.SolverOptions(warm_start_iterations=1)
+    slow = jax.tree.map(np.asarray, nash_jax.solve(game, X0 + SHIFT, warm_start=cold, options=strict))
+    assert np.all(slow.guess_iterations[:, G] > 1)  # none converges in one step from a neighbour
+    assert np.all(slow.guess_status[:, 0] != GuessStatus.NOT_RUN)  # so the tiers ran
+    np.testing.assert_allclose(slow.values, cold_shifted.values, rtol=1e-8)
+
+
+def test_a_bad_warm_start_falls_back_to_the_cold_search(game, cold_shifted) -> None:
+    """Finite trajectories nowhere near an equilibrium (the co-states scaled by 50): the
+    warm start fails or needs many steps, and the cold search gives its equilibria."""
+    bad = eqx.tree_at(lambda e: e.costates, cold_shifted, 50.0 * cold_shifted.costates)
+    eq = jax.tree.map(np.asarray, nash_jax.solve(game, X0 + SHIFT, warm_start=bad))
+    assert np.all(eq.guess_status[:, 0] != GuessStatus.NOT_RUN)  # the tiers ran everywhere
+    assert eq.converged.all()
+    np.testing.assert_allclose(eq.values, cold_shifted.values, rtol=1e-8)
+
+
+def _solved(x0, guess):
+    M, K = len(x0), 3
+    return {"x0": np.asarray(x0, float), "ts": np.tile(np.linspace(0.0, 1.0, K), (M, 1)),
+            "states": np.zeros((M, K, 2)), "costates": np.zeros((M, K, 2, 2)),
+            "guess": np.asarray(guess), "converged": np.ones(M, bool)}  # fmt: skip
+
+
+def test_nearest_warm_starts_give_the_nearest_state_of_each_kind() -> None:
+    solved = _solved(np.arange(12.0).reshape(6, 2), [0, 0, 1, 1, 0, 2])
+    solved["converged"][1] = False
+    ws = nash_jax.nearest_warm_starts(solved, np.array([[0.1, 1.1], [10.0, 11.0]]), k=3, candidates=4)
+    # state 0: candidates 0, 2, 3, 4 (1 did not converge): kinds 0, 1, 1, 0
+    # state 1 is solved state 5 itself: 5 (kind 2), 4 (kind 0), 3 (kind 1)
+    np.testing.assert_array_equal([w.source for w in ws], [[0, 5], [2, 4], [-1, 3]])
+    assert np.isfinite(ws[2].ts[1]).all() and not np.isfinite(ws[2].ts[0]).any()  # no third kind
+    # without kinds: the k nearest
+    del solved["guess"]
+    ws = nash_jax.nearest_warm_starts(solved, np.array([[0.1, 1.1]]), k=2)
+    np.testing.assert_array_equal([w.source for w in ws], [[0], [2]])
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [(dict(k=0), "`k`"), (dict(k=3, candidates=2), "`candidates`"),
+     (dict(x0=np.zeros((2, 3))), "`x0`"), (dict(x0=np.full((1, 2), np.nan)), "`x0`"),
+     (dict(t0=np.zeros(3)), "`t0`")],
+)  # fmt: skip
+def test_nearest_warm_starts_refuse_bad_input(kwargs, match) -> None:
+    solved = _solved(np.arange(12.0).reshape(6, 2), [0, 0, 1, 1, 0, 2])
+    x0 = kwargs.pop("x0", np.zeros((2, 2)))
+    with pytest.raises(ValueError, match=match):
+        nash_jax.nearest_warm_starts(solved, x0, **kwargs)
+    solved["converged"][:] = False
+    with pytest.raises(ValueError, match="no converged"):
+        nash_jax.nearest_warm_starts(solved, np.zeros((2, 2)))

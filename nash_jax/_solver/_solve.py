@@ -90,6 +90,13 @@ class SolverOptions(eqx.Module):
       doublings; `Equilibria.steps_per_segment` says which grid each state's solution
       satisfies. `None` turns this off (every state on `steps_per_segment`). Each finer
       grid compiles its own programs on first use.
+    - `warm_start_iterations`: a given warm start (`solve`'s `warm_start`) that
+      converged within this many Newton iterations stands for its state: the guess
+      tiers skip the state. One that needed more is a start like any other (the tiers
+      run for its state and the lowest converged start is kept): warm starts take full
+      Newton steps, and one that needed many may have been carried to another
+      equilibrium than the one it started next to (docs/SOLVER.md, "Warm starts from
+      states solved before"). `None`: every converged warm start stands.
     """
 
     num_segments: int = eqx.field(static=True, default=30)
@@ -112,6 +119,7 @@ class SolverOptions(eqx.Module):
     branch_neighbours: int = eqx.field(static=True, default=1)
     discretisation_rtol: float | None = eqx.field(static=True, default=DISCRETISATION_RTOL)
     max_refinements: int = eqx.field(static=True, default=2)
+    warm_start_iterations: int | None = eqx.field(static=True, default=6)
 
     def __check_init__(self):
         if self.num_segments < 1 or self.steps_per_segment < 1:
@@ -146,6 +154,15 @@ class SolverOptions(eqx.Module):
             raise ValueError(
                 "SolverOptions: `discretisation_rtol` must be None or > 0, got "
                 f"{self.discretisation_rtol!r}"
+            )
+        if self.warm_start_iterations is not None and (
+            isinstance(self.warm_start_iterations, bool)
+            or not isinstance(self.warm_start_iterations, int)
+            or self.warm_start_iterations < 1
+        ):
+            raise ValueError(
+                "SolverOptions: `warm_start_iterations` must be None or an integer >= 1, got "
+                f"{self.warm_start_iterations!r}"
             )
         for name in ("min_converged", "neighbours", "neighbour_passes", "branch_neighbours",
                      "max_refinements"):  # fmt: skip
@@ -556,23 +573,29 @@ def solve(
       control entry) to start Newton from, or a sequence of such
       tiers: a later tier runs only for the states with fewer than
       `options.min_converged` converged starts. Default `game.guess_controls()`. The
-      `guess_*` outputs index the tiers' rows in order, then `warm_start`'s column (if
-      given), then `options.branch_neighbours` branch completions per guess (guess by
+      `guess_*` outputs index the tiers' rows in order, then `warm_start`'s columns (one
+      per set of trajectories given), then `options.branch_neighbours` branch completions per guess (guess by
       guess), then the neighbours' warm starts; starts never run have
       `guess_iterations == 0` and `GuessStatus.NOT_RUN`.
     - `warm_start`: optional trajectories to start from, one per state: anything with
       `ts (N, K)`, `states (N, K, n)` and `costates (N, K, P, n)` (an `Equilibria`, a
       `DifferentiableEquilibrium`, an earlier solve's result at another `t0` or other
-      parameters). The shooting unknowns are read off it at this
+      parameters, `nearest_warm_starts` of states solved before), or a list of such
+      (several starts per state). The shooting unknowns are read off it at this
       solve's segment starts (linear interpolation in time; clamped outside `ts`), and
       Newton runs from them first, on the game itself and the returned grid (no
-      continuation); the guess tiers then run only for the states with fewer than
-      `options.min_converged` converged starts, i.e. by default where the warm start
-      failed or was not given (a row with a non-finite entry gives none). It is the
-      `guess_*` column `G` (after the guesses' rows), and `Equilibria.guess == G` where it
-      won. A warm start that converges is not compared with the cold starts: it is the
-      equilibrium followed from the warm start's (the one a receding-horizon loop or a
-      parameter sweep wants), not necessarily the state's lowest-cost one.
+      continuation), with full steps (no backtracking: a start from a nearby state has
+      an inconsistent first segment, whose defect the first full step removes, where a
+      line search would cut the step and crawl); the guess tiers then run only for the
+      states with fewer than `options.min_converged` warm starts converged within
+      `options.warm_start_iterations` Newton iterations, i.e. by default where none
+      did or none was given (a row with a non-finite entry gives none). They are the
+      `guess_*` columns `G, G + 1, ...` (after the guesses' rows), and
+      `Equilibria.guess == G + w` where the `w`-th won. Where the tiers do not run, the
+      converged warm starts are not compared with cold starts (the lowest of them is
+      kept): they are the equilibrium followed from the given ones (what a
+      receding-horizon loop or a parameter sweep wants), not necessarily the state's
+      lowest-cost one.
     - `options`: `SolverOptions` (segments, RK4 steps, iterations, step limit, tolerance).
     - `batch_size`: lanes (state x guess pairs) per compiled Newton round; `None` for all
       lanes at once. Lanes are continuously batched: every `round_iterations` iterations,
@@ -605,11 +628,12 @@ def solve(
     guesses = np.concatenate(tiers)
     N, G = x0.shape[0], guesses.shape[0]
     k = options.neighbours
-    warm = warm_start is not None
+    warm_starts = _as_warm_starts(warm_start)
+    W = len(warm_starts)
     b = options.branch_neighbours
-    BC = G + warm  # the first branch-completion column; column G is the warm start, if any
+    BC = G + W  # the first branch-completion column; columns G.. are the warm starts
     NB = BC + G * b  # the first neighbour column
-    # starts per state: guesses, warm start, branch completions, neighbours
+    # starts per state: guesses, warm starts, branch completions, neighbours
     S = NB + k * options.neighbour_passes
     # slots: enough for the first tier; later (smaller) stages queue through them
     slots = _bucket(N * tiers[0].shape[0], batch_size)
@@ -620,6 +644,8 @@ def solve(
     starts = _Starts(N, S, game.n_players)
 
     fine = dataclasses.replace(options, search_steps_per_segment=None)
+    unbacktracked = dataclasses.replace(fine, backtracking=(1.0,))
+    plain_search = dataclasses.replace(options, backtracking=(1.0,))
 
     def newton(level, opts, rows, y0):
         """Newton from `y0` for the states `rows` of `level`, refined and evaluated on the
@@ -628,8 +654,10 @@ def solve(
         y, its, status = _run_newton(
             level, opts, active, mesh, *args, y0, slots, progress, rows, sparsity
         )
+        # the evaluation takes no backtracking: one program for the starts with and without
+        same = dataclasses.replace(opts, backtracking=options.backtracking)
         y, v, r = _map_batches(
-            lambda a, b, c, v: _evaluate(level, opts, active, mesh, a, b, c, v, sparsity),
+            lambda a, b, c, v: _evaluate(level, same, active, mesh, a, b, c, v, sparsity),
             slots, mesh, *args, y, valid=True,
         )  # fmt: skip
         # converged: the residual at the final unknowns is below tol (whether or not
@@ -641,14 +669,16 @@ def solve(
         )  # fmt: skip
         return y, v, r, its, status, ok
 
-    def run(level, lanes, y0, warm=False):
+    def run(level, lanes, y0, warm=False, plain=False):
         """Newton from `y0` on the lanes `lanes` (flat `state * S + start`) of `level`.
         Cold starts search on the coarser search system; a lane that converged there but
         not after the refinement (a penalty too sharp for the search grid) goes on with
         the globalised Newton on the returned system itself. Warm starts (`warm`: close
-        to a root) run on the returned system from the start."""
+        to a root) run on the returned system from the start; `plain` ones without
+        backtracking (the given warm starts: see `solve`)."""
         rows = lanes // S
-        y, v, r, its, status, ok = newton(level, fine if warm else options, rows, y0)
+        opts = (unbacktracked if plain else fine) if warm else (plain_search if plain else options)
+        y, v, r, its, status, ok = newton(level, opts, rows, y0)
         again = np.flatnonzero(status == GuessStatus.UNREFINED)
         if again.size and not warm and options.search_steps < options.steps_per_segment:
             out = newton(level, fine, rows[again], _take(y, again))
@@ -658,11 +688,15 @@ def solve(
         starts.record(lanes, y, v, r, its, status, ok)
 
     # 0. the warm starts, on the game itself
-    if warm:
-        y_warm, given = _warm_unknowns(game, options, active, x0, t0, warm_start)
-        rows = np.flatnonzero(given)
-        if rows.size:
-            run(game, rows * S + G, _take(y_warm, rows), warm=True)
+    for w, trajectories in enumerate(warm_starts):
+        y_warm, given, through_x0 = _warm_unknowns(game, options, active, x0, t0, trajectories)
+        # a trajectory through the state (e.g. this solve's own solution) is next to a
+        # root of the returned grid; one from another state is a start, searched like a
+        # cold one on the coarser grid, then refined (the same roots at less cost)
+        for rows, on_grid in ((np.flatnonzero(given & through_x0), True),
+                              (np.flatnonzero(given & ~through_x0), False)):  # fmt: skip
+            if rows.size:
+                run(game, rows * S + G + w, _take(y_warm, rows), warm=on_grid, plain=True)
     # 1. cold starts on the easiest game, 2. every converged one carried through the
     # harder games (the continuation); a later tier runs for every state with fewer than
     # `min_converged` starts converged on the game itself (also where the continuation
@@ -671,7 +705,7 @@ def solve(
     for tier in tiers:
         cols = np.arange(first, first + tier.shape[0])
         first += tier.shape[0]
-        todo = np.flatnonzero(starts.ok[:, :NB].sum(axis=1) < options.min_converged)
+        todo = np.flatnonzero(_standing(starts, G, W, options) < options.min_converged)
         if todo.size == 0:
             break
         lanes = (todo[:, None] * S + cols[None, :]).reshape(-1)
@@ -797,6 +831,10 @@ def solve(
     return jax.tree.map(jnp.asarray, eq)
 
 
+WARM_START_XTOL = 1e-8
+"""A warm start's trajectory passes through the state solved when its state at `t0`
+equals `x0` to this relative tolerance (per entry, relative to `max(|x0|, 1)`)."""
+
 DISTINCT_RTOL = 1e-6
 """Two converged starts of a state found the same equilibrium when their `V_1 + ... + V_P`
 agree to this relative tolerance (their residuals are far below it)."""
@@ -870,9 +908,32 @@ def interpolate_rows(ts: np.ndarray, z: np.ndarray, t: np.ndarray) -> np.ndarray
     return (1.0 - w) * z_lo + w * z_hi
 
 
+def _standing(starts: "_Starts", G: int, W: int, options: SolverOptions) -> np.ndarray:
+    """Per state, the converged starts that count against `options.min_converged` before
+    a guess tier: every converged start but the warm starts that needed more than
+    `options.warm_start_iterations` Newton iterations."""
+    ok = starts.ok.copy()
+    if options.warm_start_iterations is not None:
+        slow = starts.iterations[:, G : G + W] > options.warm_start_iterations
+        ok[:, G : G + W] &= ~slow
+    return ok[:, : G + W + G * options.branch_neighbours].sum(axis=1)
+
+
+def _as_warm_starts(warm_start) -> tuple:
+    """`solve`'s `warm_start` as a tuple of trajectory sets (empty for `None`)."""
+    if warm_start is None:
+        return ()
+    if isinstance(warm_start, (list, tuple)) and not hasattr(warm_start, "ts"):
+        if not warm_start:
+            raise ValueError("solve: `warm_start` must be None, trajectories or a non-empty list of them")
+        return tuple(warm_start)
+    return (warm_start,)
+
+
 def _warm_unknowns(game, options: SolverOptions, active, x0, t0, warm):
     """The (active) shooting unknowns of `warm`'s trajectories at each state's segment
-    starts, and which states have them (every entry finite)."""
+    starts, which states have them (every entry finite), and which of those
+    trajectories pass through the state's `x0` at its `t0` (`WARM_START_XTOL`)."""
     try:
         ts, states, costates = (np.asarray(getattr(warm, f), dtype=float) for f in ("ts", "states", "costates"))
     except (AttributeError, TypeError, ValueError):
@@ -894,11 +955,12 @@ def _warm_unknowns(game, options: SolverOptions, active, x0, t0, warm):
     zj = interpolate_rows(ts, z, tj)  # (N, M, n + P n)
     given = np.all(np.isfinite(ts), axis=1) & np.all(np.isfinite(z), axis=(1, 2))
     zj = np.where(given[:, None, None], zj, 0.0)
+    through_x0 = np.all(np.abs(zj[:, 0, :n] - x0) <= WARM_START_XTOL * np.maximum(np.abs(x0), 1.0), axis=1)
     shooting = options.shooting(game, active)
     y = ShootingUnknowns(
         zj[:, 0, n:][:, shooting._costate_index()], np.asarray(shooting.reduce(zj[:, 1:]))
     )
-    return y, given
+    return y, given, through_x0
 
 
 def _continuation_levels(game: AbstractGame, options: SolverOptions) -> tuple[AbstractGame, ...]:
