@@ -562,8 +562,9 @@ def solve(
     then, for every guess that failed for a state, the roots the same guess reached from
     its nearest states (branch completion); then, for states still unsolved, the
     equilibria of their nearest states; last, a finer grid for the states the returned
-    one does not resolve. The other warm starts run Newton on the returned grid directly.
-    Enables float64 (`jax_enable_x64`).
+    one does not resolve. The continuation's and the neighbours' warm starts run Newton on
+    the returned grid directly; given warm starts: see `warm_start`. Enables float64
+    (`jax_enable_x64`).
 
     **Arguments:**
     - `game`: the game, e.g. `nash_jax.intersection()`.
@@ -574,8 +575,9 @@ def solve(
       tiers: a later tier runs only for the states with fewer than
       `options.min_converged` converged starts. Default `game.guess_controls()`. The
       `guess_*` outputs index the tiers' rows in order, then `warm_start`'s columns (one
-      per set of trajectories given), then `options.branch_neighbours` branch completions per guess (guess by
-      guess), then the neighbours' warm starts; starts never run have
+      per set of trajectories given), then `options.branch_neighbours` branch
+      completions per guess (guess by guess), then the neighbours' warm starts; starts
+      never run have
       `guess_iterations == 0` and `GuessStatus.NOT_RUN`.
     - `warm_start`: optional trajectories to start from, one per state: anything with
       `ts (N, K)`, `states (N, K, n)` and `costates (N, K, P, n)` (an `Equilibria`, a
@@ -583,10 +585,12 @@ def solve(
       parameters, `nearest_warm_starts` of states solved before), or a list of such
       (several starts per state). The shooting unknowns are read off it at this
       solve's segment starts (linear interpolation in time; clamped outside `ts`), and
-      Newton runs from them first, on the game itself and the returned grid (no
-      continuation), with full steps (no backtracking: a start from a nearby state has
-      an inconsistent first segment, whose defect the first full step removes, where a
-      line search would cut the step and crawl); the guess tiers then run only for the
+      Newton runs from them first, on the game itself (no continuation), with full steps
+      (no backtracking: a start from a nearby state has an inconsistent first segment,
+      whose defect the first full step removes, where a line search would cut the step
+      and crawl): a trajectory through the state at `t0` (`WARM_START_XTOL`) on the
+      returned grid, one from another state on the coarser search grid, then refined,
+      like a cold guess; the guess tiers then run only for the
       states with fewer than `options.min_converged` warm starts converged within
       `options.warm_start_iterations` Newton iterations, i.e. by default where none
       did or none was given (a row with a non-finite entry gives none). They are the
