@@ -65,6 +65,11 @@ def solve_variant(game, x0: np.ndarray, own_speed: bool, **kwargs) -> nash_jax.E
     return jax.tree.map(lambda *a: np.concatenate([np.asarray(b) for b in a]), *eqs)
 
 
+def totals(eq) -> np.ndarray:
+    """Each state's `V_1 + V_2` of an `Equilibria` (`inf` where it did not converge)."""
+    return np.where(np.asarray(eq.converged), np.asarray(eq.values).sum(axis=1), np.inf)
+
+
 def excess(totals: np.ndarray, best: np.ndarray) -> np.ndarray:
     """Relative excess `(total - best) / max(|best|, 1)` of each state's `V_1 + V_2` over
     the best known (`inf` where `totals` has none, NaN where nothing is known). The floor

@@ -129,17 +129,18 @@ class Params:
     lo: tuple[float, float]
     hi: tuple[float, float]
     tiers: tuple[tuple[tuple[float, float], ...], ...]
-    segments: int = 30
-    steps: int = 10
-    search_steps: int = 6
-    refine_iterations: int = 3
-    max_iterations: int = 40
-    round_iterations: int = 5
-    max_step: float = 1000.0
-    backtracking: tuple[float, ...] = (1.0, 0.5, 0.25, 0.125, 0.0625)
-    armijo: float = 1e-4
-    tol: float = 1e-6
-    min_converged: int = 1
+    # the solver's settings, always read off a `SolverOptions` (`params_of`)
+    segments: int
+    steps: int
+    search_steps: int
+    refine_iterations: int
+    max_iterations: int
+    round_iterations: int
+    max_step: float
+    backtracking: tuple[float, ...]
+    armijo: float
+    tol: float
+    min_converged: int
     logistic: str = "shared"  # the penalty's logistic factors: see `_zones`
 
     @property

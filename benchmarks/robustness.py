@@ -50,10 +50,6 @@ import _variants  # noqa: E402
 GRID = np.array([(a, b) for a in np.linspace(-5, 10, 6) for b in np.linspace(-5, 10, 6)])
 
 
-def _totals(eq) -> np.ndarray:
-    return np.where(np.asarray(eq.converged), np.asarray(eq.values).sum(axis=1), np.inf)
-
-
 def _scipy(variant, game, x0, processes) -> np.ndarray:
     params = ref.params_of(game)
     if not variant.own_speed:
@@ -93,13 +89,13 @@ def run_variant(variant, args, reference: dict[str, Any] | None = None) -> dict[
     start = time.perf_counter()
     eq = solve()
     second = time.perf_counter() - start
-    searches = {"defaults": _totals(eq)}
+    searches = {"defaults": _variants.totals(eq)}
     if reference is None:
         guesses = np.concatenate([np.concatenate([np.asarray(t) for t in game.guess_controls()]), GRID])
-        searches["exhaustive"] = _totals(solve(guesses=guesses))
+        searches["exhaustive"] = _variants.totals(solve(guesses=guesses))
         if game.continuation():
             direct = nash_jax.SolverOptions(continuation=False)
-            searches["exhaustive, no continuation"] = _totals(solve(guesses=guesses, options=direct))
+            searches["exhaustive, no continuation"] = _variants.totals(solve(guesses=guesses, options=direct))
     best = np.min(np.stack(list(searches.values())), axis=0)
     if reference is not None:
         best = np.minimum(best, np.asarray(reference["best_known_totals"], dtype=float))

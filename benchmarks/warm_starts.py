@@ -33,10 +33,6 @@ import _results  # noqa: E402  (benchmarks/_results.py)
 import _variants  # noqa: E402
 
 
-def _totals(eq) -> np.ndarray:
-    return np.where(np.asarray(eq.converged), np.asarray(eq.values).sum(axis=1), np.inf)
-
-
 def _timed(fn):
     fn()
     start = time.perf_counter()
@@ -59,7 +55,7 @@ def run_variant(variant, args) -> dict:
         return nash_jax.solve(game, x0, warm_start=starts), starts
 
     (warm, starts), warm_seconds = _timed(warm_solve)
-    c, w = _totals(cold), _totals(warm)
+    c, w = _variants.totals(cold), _variants.totals(warm)
     ex = _variants.excess(w, c)
     known = np.isfinite(c)
     given = np.stack([np.asarray(s.source) >= 0 for s in starts], axis=1)
