@@ -709,7 +709,7 @@ def solve(
     for tier in tiers:
         cols = np.arange(first, first + tier.shape[0])
         first += tier.shape[0]
-        todo = np.flatnonzero(_standing(starts, G, W, options) < options.min_converged)
+        todo = np.flatnonzero(_standing(starts, G, W, NB, options) < options.min_converged)
         if todo.size == 0:
             break
         lanes = (todo[:, None] * S + cols[None, :]).reshape(-1)
@@ -912,15 +912,16 @@ def interpolate_rows(ts: np.ndarray, z: np.ndarray, t: np.ndarray) -> np.ndarray
     return (1.0 - w) * z_lo + w * z_hi
 
 
-def _standing(starts: "_Starts", G: int, W: int, options: SolverOptions) -> np.ndarray:
-    """Per state, the converged starts that count against `options.min_converged` before
-    a guess tier: every converged start but the warm starts that needed more than
+def _standing(starts: "_Starts", G: int, W: int, NB: int, options: SolverOptions) -> np.ndarray:
+    """Per state, the converged starts before the neighbours' columns (`NB`) that count
+    against `options.min_converged` before a guess tier: every converged one but the
+    warm starts (columns `G .. G + W - 1`) that needed more than
     `options.warm_start_iterations` Newton iterations."""
     ok = starts.ok.copy()
     if options.warm_start_iterations is not None:
         slow = starts.iterations[:, G : G + W] > options.warm_start_iterations
         ok[:, G : G + W] &= ~slow
-    return ok[:, : G + W + G * options.branch_neighbours].sum(axis=1)
+    return ok[:, :NB].sum(axis=1)
 
 
 def _as_warm_starts(warm_start) -> tuple:
