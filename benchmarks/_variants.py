@@ -49,6 +49,16 @@ CATALOGUE = (
 )
 
 
+def selected(only, parser, *, own_speed: bool = True) -> list[Variant]:
+    """The catalogue's variants named in `only` (all where `only` is empty or None),
+    without the own-speed ones unless `own_speed`; an unknown name is the `argparse`
+    parser's error, with the catalogue's names."""
+    unknown = set(only or ()) - {v.name for v in CATALOGUE}
+    if unknown:
+        parser.error(f"--only: no variant named {sorted(unknown)}; the catalogue: {[v.name for v in CATALOGUE]}")
+    return [v for v in CATALOGUE if (own_speed or not v.own_speed) and (not only or v.name in only)]
+
+
 def with_own_speed(game: nash_jax.IntersectionGame, x0: np.ndarray) -> nash_jax.IntersectionGame:
     """`game` with each player's target speed `vbar_i` set to its speed in `x0`."""
     return eqx.tree_at(lambda g: g.vbar, game, jnp.asarray(np.asarray(x0)[1::2], game.vbar.dtype))

@@ -17,7 +17,6 @@ or lower.
 """
 
 import argparse
-import sys
 import time
 from pathlib import Path
 from typing import Any, NamedTuple

@@ -89,8 +89,7 @@ def main() -> None:
     p.add_argument("--out", type=Path, default=Path("benchmarks/results/discretisation.json"))
     args = p.parse_args()
     args.steps = sorted(set(args.steps))
-    variants = [v for v in _variants.CATALOGUE
-                if not v.own_speed and (not args.only or v.name in args.only)]  # fmt: skip
+    variants = _variants.selected(args.only, p, own_speed=False)
     run = _results.provenance("discretisation.py")
     rows = []
     for v in variants:

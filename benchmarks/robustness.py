@@ -190,7 +190,7 @@ def main() -> None:
                    help="earlier runs' JSON (same --n, --seed) whose best known sums to reuse")
     p.add_argument("--out", type=Path, default=Path("benchmarks/results/robustness.json"))
     args = p.parse_args()
-    variants = [v for v in _variants.CATALOGUE if not args.only or v.name in args.only]
+    variants = _variants.selected(args.only, p)
     references, reference_run = {}, None
     for path in args.reference or ():
         old = json.loads(path.read_text())

@@ -176,3 +176,85 @@ def test_nearest_warm_starts_refuse_bad_input(kwargs, match) -> None:
     solved["converged"][:] = False
     with pytest.raises(ValueError, match="no converged"):
         nash_jax.nearest_warm_starts(solved, np.zeros((2, 2)))
+
+
+class _Oracle:
+    """A predictor: anything with `warm_start(game, x0, t0)` and no trajectories."""
+
+    def __init__(self, solution):
+        self.solution, self.calls = solution, []
+
+    def warm_start(self, game, x0, t0):
+        self.calls.append((np.asarray(x0), np.asarray(t0)))
+        return self.solution
+
+
+def test_a_predictor_is_asked_for_its_warm_start(game, cold) -> None:
+    """`warm_start=predictor` calls `predictor.warm_start(game, x0, t0)` once and starts
+    from what it returns like from another state's trajectories (on the coarser search
+    grid, then refined): here the exact solutions, so the search grid's root next to
+    them, refined to the same equilibria, without the tiers."""
+    oracle = _Oracle(cold)
+    G = sum(len(t) for t in game.guess_controls())
+    eq = jax.tree.map(np.asarray, nash_jax.solve(game, X0, warm_start=[oracle]))
+    (x0, t0), = oracle.calls
+    np.testing.assert_array_equal(x0, X0)
+    np.testing.assert_array_equal(np.broadcast_to(t0, (len(X0),)), 0.0)
+    assert eq.converged.all() and np.all(eq.guess == G)
+    assert np.all(eq.guess_status[:, :G] == GuessStatus.NOT_RUN)
+    assert np.all(eq.guess_iterations[:, G] <= nash_jax.SolverOptions().warm_start_iterations)
+    np.testing.assert_allclose(eq.values, cold.values, rtol=1e-9)
+
+
+def _zero_costate_model(game):
+    """A policy model predicting zero co-states everywhere: the intersection game's
+    control law then gives zero accelerations (0 lies in every player's bounds)."""
+    import jax.numpy as jnp
+
+    from nash_jax.learn._normalisation import identity
+
+    class ZeroCostate(nash_jax.learn.AbstractPolicyModel):
+        kind = "zero"  # a class attribute, not a field
+        input_norm: object
+        player_states: tuple = eqx.field(static=True)
+
+        def costate(self, x, t):
+            return jnp.zeros((len(self.player_states), game.state_dim), jnp.float32)
+
+        def training_loss(self, data, trajectory_weight, targets=None):
+            raise NotImplementedError
+
+        def validation_error(self, data):
+            raise NotImplementedError
+
+    return ZeroCostate(identity(game.state_dim + 1), game.player_states)
+
+
+def test_a_models_warm_start_is_its_closed_loop_from_each_state(game) -> None:
+    """Zero predicted co-states: zero controls, so each car keeps its speed, `d(t) = d0 +
+    v0 (t - t0)`, from each state's own `t0` to `T`; the co-states are the model's."""
+    from nash_jax.learn import model_warm_start
+
+    t0 = np.array([0.0, 0.5, 1.0, 2.5])
+    ws = model_warm_start(_zero_costate_model(game), game, X0, t0)
+    ts, states = np.asarray(ws.ts), np.asarray(ws.states)
+    K = ts.shape[1]
+    assert states.shape == (4, K, 4) and np.asarray(ws.costates).shape == (4, K, 2, 4)
+    np.testing.assert_allclose(ts[:, 0], t0) and np.testing.assert_allclose(ts[:, -1], game.horizon)
+    dt = ts - t0[:, None]
+    np.testing.assert_allclose(states[..., 0], X0[:, None, 0] + X0[:, None, 1] * dt, rtol=1e-12)
+    np.testing.assert_allclose(states[..., 2], X0[:, None, 2] + X0[:, None, 3] * dt, rtol=1e-12)
+    np.testing.assert_allclose(states[..., [1, 3]], np.broadcast_to(X0[:, None, [1, 3]], (4, K, 2)))
+    assert np.all(np.asarray(ws.costates) == 0) and np.all(np.asarray(ws.source) == -1)
+
+
+@pytest.mark.parametrize("bad", ["a stack", "x0 of another size", "t0 past T"])
+def test_model_warm_start_refuses_bad_input(game, bad) -> None:
+    from nash_jax.learn import model_warm_start, stack_models
+
+    model = _zero_costate_model(game)
+    args = {"a stack": (stack_models([model, model]), X0, 0.0),
+            "x0 of another size": (model, X0[:, :3], 0.0),
+            "t0 past T": (model, X0, game.horizon)}[bad]  # fmt: skip
+    with pytest.raises(ValueError, match="model_warm_start"):
+        model_warm_start(args[0], game, *args[1:])

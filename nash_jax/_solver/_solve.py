@@ -582,15 +582,18 @@ def solve(
     - `warm_start`: optional trajectories to start from, one per state: anything with
       `ts (N, K)`, `states (N, K, n)` and `costates (N, K, P, n)` (an `Equilibria`, a
       `DifferentiableEquilibrium`, an earlier solve's result at another `t0` or other
-      parameters, `nearest_warm_starts` of states solved before), or a list of such
-      (several starts per state). The shooting unknowns are read off it at this
+      parameters, `nearest_warm_starts` of states solved before), or a predictor of
+      them, an object with a method `warm_start(game, x0, t0)` that returns such
+      trajectories (a trained `nash_jax.learn` model: its closed loop,
+      `nash_jax.learn.model_warm_start`), or a list of such (several starts per
+      state). The shooting unknowns are read off it at this
       solve's segment starts (linear interpolation in time; clamped outside `ts`), and
       Newton runs from them first, on the game itself (no continuation), with full steps
       (no backtracking: a start from a nearby state has an inconsistent first segment,
       whose defect the first full step removes, where a line search would cut the step
       and crawl): a trajectory through the state at `t0` (`WARM_START_XTOL`) on the
-      returned grid, one from another state on the coarser search grid, then refined,
-      like a cold guess; the guess tiers then run only for the
+      returned grid, one from another state or a predictor's on the coarser search
+      grid, then refined, like a cold guess; the guess tiers then run only for the
       states with fewer than `options.min_converged` warm starts converged within
       `options.warm_start_iterations` Newton iterations, i.e. by default where none
       did or none was given (a row with a non-finite entry gives none). They are the
@@ -632,7 +635,7 @@ def solve(
     guesses = np.concatenate(tiers)
     N, G = x0.shape[0], guesses.shape[0]
     k = options.neighbours
-    warm_starts = _as_warm_starts(warm_start)
+    warm_starts = _as_warm_starts(warm_start, game, x0, t0)
     W = len(warm_starts)
     b = options.branch_neighbours
     BC = G + W  # the first branch-completion column; columns G.. are the warm starts
@@ -692,11 +695,13 @@ def solve(
         starts.record(lanes, y, v, r, its, status, ok)
 
     # 0. the warm starts, on the game itself
-    for w, trajectories in enumerate(warm_starts):
+    for w, (trajectories, predicted) in enumerate(warm_starts):
         y_warm, given, through_x0 = _warm_unknowns(game, options, active, x0, t0, trajectories)
-        # a trajectory through the state (e.g. this solve's own solution) is next to a
-        # root of the returned grid; one from another state is a start, searched like a
-        # cold one on the coarser grid, then refined (the same roots at less cost)
+        # a trajectory of an equilibrium through the state (e.g. this solve's own
+        # solution) is next to a root of the returned grid; one from another state, or a
+        # predictor's, is a start, searched like a cold one on the coarser grid, then
+        # refined (the same roots at less cost)
+        through_x0 &= not predicted
         for rows, on_grid in ((np.flatnonzero(given & through_x0), True),
                               (np.flatnonzero(given & ~through_x0), False)):  # fmt: skip
             if rows.size:
@@ -924,15 +929,27 @@ def _standing(starts: "_Starts", G: int, W: int, NB: int, options: SolverOptions
     return ok[:, :NB].sum(axis=1)
 
 
-def _as_warm_starts(warm_start) -> tuple:
-    """`solve`'s `warm_start` as a tuple of trajectory sets (empty for `None`)."""
+def _as_warm_starts(warm_start, game, x0, t0) -> tuple:
+    """`solve`'s `warm_start` as a tuple of `(trajectories, predicted)` (empty for
+    `None`): each predictor among them (an object with a `warm_start(game, x0, t0)`
+    method but no trajectories, e.g. a learned model) replaced by its prediction, and
+    flagged so."""
     if warm_start is None:
         return ()
     if isinstance(warm_start, (list, tuple)) and not hasattr(warm_start, "ts"):
         if not warm_start:
             raise ValueError("solve: `warm_start` must be None, trajectories or a non-empty list of them")
-        return tuple(warm_start)
-    return (warm_start,)
+        entries = tuple(warm_start)
+    else:
+        entries = (warm_start,)
+
+    def trajectories(entry):
+        predict = getattr(entry, "warm_start", None)
+        if not hasattr(entry, "ts") and callable(predict):
+            return predict(game, x0, t0), True
+        return entry, False
+
+    return tuple(trajectories(entry) for entry in entries)
 
 
 def _warm_unknowns(game, options: SolverOptions, active, x0, t0, warm):

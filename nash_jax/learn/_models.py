@@ -175,6 +175,14 @@ class AbstractPolicyModel(eqx.Module):
         hi = jnp.asarray(game.control_upper, DTYPE)
         return jnp.clip(0.5 * lam_v, lo, hi)
 
+    def warm_start(self, game: AbstractGame, x0: Float[ArrayLike, "N n"], t0=0.0):
+        """`nash_jax.learn.model_warm_start(self, game, x0, t0)`: the model's predicted
+        trajectories from each state, as a `WarmStart`; what lets
+        `solve(game, x0, t0, warm_start=model)` take the model itself."""
+        from ._warm_start import model_warm_start
+
+        return model_warm_start(self, game, x0, t0)
+
     def loss_targets(self, data: TrainingSet):
         """Constants of `training_loss` on `data` that do not depend on the trained arrays
         (a pytree, or `None`). The training loop computes them once per compiled chunk,

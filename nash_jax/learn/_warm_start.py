@@ -1,0 +1,99 @@
+"""Warm starts for `solve` from a learned model (docs/LEARNING.md, "Models as warm starts").
+
+A model trained on solved equilibria predicts each state's co-states; rolled out in closed
+loop from the state (both players on the game's own control law at the predicted
+co-states), it gives a whole trajectory, states and co-states, which `solve` reads its
+shooting unknowns off like any other warm start. Where the model is good, Newton starts
+a few steps from the equilibrium; where it is not, the warm start does not converge
+within `SolverOptions.warm_start_iterations` and the cold search runs as without it.
+"""
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import ArrayLike, Float
+
+from .._game import AbstractGame
+from .._pmp import equilibrium_controls
+from .._solver._integrate import RK4, integrate_fixed
+from .._solver._warm_starts import WarmStart
+from .._x64 import enable_x64, float64_game
+from ._models import AbstractPolicyModel
+
+STEPS = 120
+"""RK4 steps of the roll-out on `[t0, T]` (every one saved): a multiple of `solve`'s
+default segment count, so that its segment starts lie on the roll-out's points."""
+
+
+@eqx.filter_jit
+def _rollouts(model, game, x0, t0, steps: int):
+    T = jnp.asarray(game.horizon, x0.dtype)
+
+    def costate(x, t):
+        return model.costate(x, t).astype(x.dtype)
+
+    def field(t, x, args):
+        return game.dynamics(x, equilibrium_controls(game, x, costate(x, t)))
+
+    def one(x, t):
+        xs = integrate_fixed(diffrax.ODETerm(field), RK4(), x, t, T, steps, save_steps=True)
+        ts = t + (T - t) * jnp.arange(steps + 1) / steps
+        return ts, xs, jax.vmap(costate)(xs, ts)
+
+    return jax.vmap(one)(x0, t0)
+
+
+def model_warm_start(
+    model: AbstractPolicyModel,
+    game: AbstractGame,
+    x0: Float[ArrayLike, "N n"],
+    t0: Float[ArrayLike, ""] | Float[ArrayLike, " N"] = 0.0,
+) -> WarmStart:
+    """A warm start for `solve` from a learned model: from each state, the closed-loop
+    trajectory in which every player plays the game's control law
+    (`nash_jax.equilibrium_controls`) at the model's co-states `model.costate(x, t)`,
+    and those co-states along it (RK4, `STEPS` steps on `[t0, T]`, in float64; the
+    model evaluates in its own precision).
+
+    `solve(game, x0, t0, warm_start=model)` calls this itself; call it to reuse one
+    prediction, or to combine it with other warm starts in a list.
+
+    **Arguments:**
+    - `model`: one trained model (not a stack), e.g. a `CostateNetwork` or a
+      `ValueNetwork` trained on equilibria of `game`.
+    - `game`: the game whose equilibria it predicts (dynamics, control law, horizon).
+    - `x0`: initial states `(N, n)`.
+    - `t0`: initial times in `[0, T)`, a scalar or `(N,)`.
+
+    **Returns:** a `WarmStart` with `STEPS + 1` points per state; `source` is -1 (no solved
+    state) and rows whose roll-out is not finite are left so (`solve` gives those states
+    no start from them).
+
+    **Raises:** `ValueError` for a stack of models, a model of another state size, or bad
+    `x0` / `t0`.
+    """
+    from ._models import model_count
+
+    if not isinstance(model, AbstractPolicyModel) or model_count(model) is not None:
+        raise ValueError("model_warm_start: `model` must be one (unstacked) AbstractPolicyModel")
+    enable_x64()
+    game = float64_game(game)
+    n = game.state_dim
+    x0 = np.asarray(x0, dtype=float)
+    if x0.ndim != 2 or x0.shape[1] != n or not np.all(np.isfinite(x0)):
+        raise ValueError(f"model_warm_start: `x0` must be finite with shape (N, {n}), got {x0.shape}")
+    if len(model.player_states) != game.n_players:
+        raise ValueError(
+            f"model_warm_start: `model` is for {len(model.player_states)} players, `game` has "
+            f"{game.n_players}"
+        )
+    N = x0.shape[0]
+    T = float(np.asarray(game.horizon))
+    t0 = np.asarray(t0, dtype=float)
+    if t0.shape not in ((), (N,)) or not np.all((t0 >= 0) & (t0 < T)):
+        raise ValueError(f"model_warm_start: `t0` must be a scalar or ({N},) in [0, T) = [0, {T:g})")
+    t0 = np.broadcast_to(t0, (N,))
+    ts, states, costates = _rollouts(model, game, jnp.asarray(x0), jnp.asarray(t0), STEPS)
+    return WarmStart(ts, states, costates, jnp.full(N, -1))
