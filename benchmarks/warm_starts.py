@@ -3,7 +3,8 @@ trained on them (`solve(..., warm_start=model)`) against the cold multi-start se
 fresh states of game variants (docs/BENCHMARKS.md, "Warm starts from solved states").
 
     python benchmarks/warm_starts.py [--pool 2048] [--n 2048] [--seed 0] [--k 2]
-        [--only NAME ...] [--models costate value] [--epochs 3000] [--times 31]
+        [--only NAME ...] [--cold-fractions 0.25 ...] [--models costate value]
+        [--epochs 3000] [--times 31]
         [--out benchmarks/results/warm_starts.json]
 
 For every variant of `benchmarks/_variants.py`'s catalogue (or `--only` those; variants
@@ -14,7 +15,10 @@ whose target speed is each player's own are skipped: their game differs per stat
 2. on `--n` fresh states (`--seed + 1`), `solve` cold (the defaults) and warm-started
    from `nearest_warm_starts(pool, x0, k=--k)`; each twice, timed on the second call
    (the first compiles what it needs), the warm one including `nearest_warm_starts`;
-3. for each of `--models`: a model of that kind trained on the pool (its converged
+3. for each of `--cold-fractions`: the fresh states alone in two stages
+   (`SolverOptions(cold_fraction=...)`: that fraction of them cold, the others
+   warm-started from the nearest of those), timed the same way;
+4. for each of `--models`: a model of that kind trained on the pool (its converged
    states sampled on `--times` instants of `[0, T]`, one in eight held out for early
    stopping; the paper's training options with at most `--epochs` epochs), then `solve`
    warm-started from the model alone and from the model and the nearest solved states
@@ -78,6 +82,10 @@ def run_variant(variant, args) -> dict:
         "cold_converged": int(np.isfinite(_variants.totals(cold)).sum()),
         **_against_cold("warm", cold, cold_seconds, warm, warm_seconds, G, len(starts), args.n),
     }
+    for fraction in args.cold_fractions:
+        options = nash_jax.SolverOptions(cold_fraction=fraction)
+        out, seconds = _timed(lambda: nash_jax.solve(game, x0, options=options))
+        row.update(_against_cold(f"two stages {fraction:g}", cold, cold_seconds, out, seconds, G, 2, args.n))
     for kind in args.models:
         model, seconds = _trained(kind, game, pool, args)
         row[f"{kind}_training_seconds"] = seconds
@@ -159,6 +167,7 @@ def main() -> None:
     p.add_argument("--k", type=int, default=2)
     p.add_argument("--only", nargs="+", default=None)
     p.add_argument("--models", nargs="*", default=[], choices=["costate", "value"])
+    p.add_argument("--cold-fractions", nargs="*", type=float, default=[])
     p.add_argument("--epochs", type=int, default=3000)
     p.add_argument("--times", type=int, default=31)
     p.add_argument("--out", type=Path, default=Path("benchmarks/results/warm_starts.json"))

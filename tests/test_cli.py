@@ -108,6 +108,8 @@ def test_plot_excludes_unconverged(solved, tmp_path, capsys):
         ["plot"],
         ["plot", "does-not-exist.npz"],
         ["plot", "x.npz", "--color-by", "rainbow"],
+        ["data", "--out", "d", "--cold-fraction", "1"],
+        ["data", "--out", "d", "--cold-fraction", "half"],
     ],
 )
 def test_bad_arguments_exit_2(argv, tmp_path, monkeypatch, capsys):

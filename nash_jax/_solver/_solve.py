@@ -97,6 +97,15 @@ class SolverOptions(eqx.Module):
       Newton steps, and one that needed many may have been carried to another
       equilibrium than the one it started next to (docs/SOLVER.md, "Warm starts from
       states solved before"). `None`: every converged warm start stands.
+    - `cold_fraction`: solve a batch in two stages: this fraction of its states, spread
+      over them (farthest-point sampling in `(x0, t0)`), with the full cold search, then
+      the others warm-started from the nearest solved ones of each of two kinds
+      (`nearest_warm_starts`; `guess_*` columns after `solve`'s `warm_start`'s). Faster
+      where the batch is dense, but a state whose warm start stands is not compared with
+      cold starts (docs/SOLVER.md, "A batch in two stages": measured, how much faster
+      and how often worse). The first stage has at least 128 states (`_staged.MIN_FIRST`):
+      smaller batches are solved in one stage. `None` (default): one stage, every state
+      searched cold.
     """
 
     num_segments: int = eqx.field(static=True, default=30)
@@ -120,6 +129,7 @@ class SolverOptions(eqx.Module):
     discretisation_rtol: float | None = eqx.field(static=True, default=DISCRETISATION_RTOL)
     max_refinements: int = eqx.field(static=True, default=2)
     warm_start_iterations: int | None = eqx.field(static=True, default=6)
+    cold_fraction: float | None = eqx.field(static=True, default=None)
 
     def __check_init__(self):
         if self.num_segments < 1 or self.steps_per_segment < 1:
@@ -163,6 +173,13 @@ class SolverOptions(eqx.Module):
             raise ValueError(
                 "SolverOptions: `warm_start_iterations` must be None or an integer >= 1, got "
                 f"{self.warm_start_iterations!r}"
+            )
+        if self.cold_fraction is not None and not (
+            isinstance(self.cold_fraction, (int, float)) and not isinstance(self.cold_fraction, bool)
+            and 0 < self.cold_fraction < 1
+        ):
+            raise ValueError(
+                f"SolverOptions: `cold_fraction` must be None or in (0, 1), got {self.cold_fraction!r}"
             )
         for name in ("min_converged", "neighbours", "neighbour_passes", "branch_neighbours",
                      "max_refinements"):  # fmt: skip
@@ -630,6 +647,13 @@ def solve(
     ):
         raise ValueError(f"solve: `batch_size` must be None or an integer >= 1, got {batch_size!r}")
     x0, t0, tiers = _check_inputs(game, x0, t0, guesses)
+    if options.cold_fraction is not None:
+        from ._staged import solve_in_stages
+
+        return solve_in_stages(
+            solve, game, x0, t0, tiers, sum(t.shape[0] for t in tiers), warm_start, options,
+            batch_size=batch_size, progress=progress,
+        )  # fmt: skip
     game = float64_game(game)
     levels = _continuation_levels(game, options)
     guesses = np.concatenate(tiers)

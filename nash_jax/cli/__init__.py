@@ -57,6 +57,17 @@ def _nonnegative_int(text: str) -> int:
     return _integer(text, 0)
 
 
+def _fraction(text: str) -> float:
+    """A number in (0, 1) from `text`."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number in (0, 1), got {text!r}") from None
+    if not 0 < value < 1:
+        raise argparse.ArgumentTypeError(f"must lie in (0, 1), got {value}")
+    return value
+
+
 def writable_directory(path: Path, flag: str) -> Path:
     """`path` as an output directory, created if missing and checked writable (a probe
     file is created and removed), before any work; `_UsageError` naming `flag` if it is
@@ -203,6 +214,10 @@ def _parser() -> argparse.ArgumentParser:
                    help="states per shard (default 256)")  # fmt: skip
     d.add_argument("--batch-size", type=_positive_int, default=512,
                    help="`batch_size` of nash_jax.solve (default 512)")  # fmt: skip
+    d.add_argument("--cold-fraction", type=_fraction, default=None,
+                   help="solve each shard in two stages: this fraction of its states with the "
+                   "cold search, the others warm-started from the nearest of them "
+                   "(SolverOptions.cold_fraction; default: all cold; docs/SOLVER.md)")  # fmt: skip
     d.add_argument("--no-progress", action="store_true", help="no progress bar")
     for module in _EXTENSIONS:
         importlib.import_module(module).register(sub)
@@ -513,6 +528,7 @@ def _data(args: argparse.Namespace) -> int:
         manifest = nash_jax.generate_dataset(
             args.out, catalogue_game(args.game), splits, batch_size=args.batch_size,
             shard_size=args.shard_size, progress=progress,
+            options=nash_jax.SolverOptions(cold_fraction=args.cold_fraction),
         )  # fmt: skip
     except ValueError as e:
         raise _UsageError(str(e)) from None
