@@ -70,6 +70,27 @@ def test_a_batch_in_two_stages_is_the_spread_part_solved_cold_then_the_rest_warm
     assert np.any((staged.guess[rest] >= G) & (staged.guess[rest] < G + WARM_STARTS))
 
 
+def test_given_warm_starts_come_first_in_both_stages(game, batch) -> None:
+    """`warm_start` rows go to each stage for its own states, as the columns before the
+    nearest states' warm starts: the batch's own solution stands for every state."""
+    x0, staged = batch
+    G = sum(len(t) for t in game.guess_controls())
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(_staged, "MIN_FIRST", FIRST)
+        again = nash_jax.solve(game, x0, warm_start=staged, options=nash_jax.SolverOptions(cold_fraction=0.25))
+    again = jax.tree.map(np.asarray, again)
+    assert again.guess_status.shape[1] == staged.guess_status.shape[1] + 1
+    assert np.all(again.guess_iterations[:, G] <= 2)
+    np.testing.assert_allclose(again.values, staged.values, rtol=1e-9)
+    # no guess ran; the first stage had its given start only, the second the nearest
+    # states' too (which reach the same equilibria: either may be kept, to roundoff)
+    assert np.all(again.guess_status[:, :G] == GuessStatus.NOT_RUN)
+    first = spread_subset(np.c_[x0, np.zeros(N)], FIRST)
+    assert np.all(again.guess[first] == G)
+    assert np.all(again.guess_status[first, G + 1 : G + 1 + WARM_STARTS] == GuessStatus.NOT_RUN)
+    assert np.all((again.guess >= G) & (again.guess <= G + WARM_STARTS))
+
+
 def test_a_batch_too_small_for_two_stages_is_solved_in_one(game) -> None:
     x0 = nash_jax.latin_hypercube(game, 8, seed=3)
     staged = nash_jax.solve(game, x0, options=nash_jax.SolverOptions(cold_fraction=0.5))

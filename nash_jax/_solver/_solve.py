@@ -953,27 +953,31 @@ def _standing(starts: "_Starts", G: int, W: int, NB: int, options: SolverOptions
     return ok[:, :NB].sum(axis=1)
 
 
-def _as_warm_starts(warm_start, game, x0, t0) -> tuple:
-    """`solve`'s `warm_start` as a tuple of `(trajectories, predicted)` (empty for
-    `None`): each predictor among them (an object with a `warm_start(game, x0, t0)`
-    method but no trajectories, e.g. a learned model) replaced by its prediction, and
-    flagged so."""
+def warm_start_entries(warm_start) -> tuple:
+    """`solve`'s `warm_start` as a tuple of its entries (trajectories or predictors; empty
+    for `None`)."""
     if warm_start is None:
         return ()
     if isinstance(warm_start, (list, tuple)) and not hasattr(warm_start, "ts"):
         if not warm_start:
             raise ValueError("solve: `warm_start` must be None, trajectories or a non-empty list of them")
-        entries = tuple(warm_start)
-    else:
-        entries = (warm_start,)
+        return tuple(warm_start)
+    return (warm_start,)
 
-    def trajectories(entry):
-        predict = getattr(entry, "warm_start", None)
-        if not hasattr(entry, "ts") and callable(predict):
-            return predict(game, x0, t0), True
-        return entry, False
 
-    return tuple(trajectories(entry) for entry in entries)
+def is_predictor(entry) -> bool:
+    """Whether a `warm_start` entry is a predictor (a `warm_start(game, x0, t0)` method,
+    no trajectories), e.g. a learned model."""
+    return not hasattr(entry, "ts") and callable(getattr(entry, "warm_start", None))
+
+
+def _as_warm_starts(warm_start, game, x0, t0) -> tuple:
+    """`solve`'s `warm_start` as a tuple of `(trajectories, predicted)`: each predictor
+    among its entries replaced by its prediction, and flagged so."""
+    return tuple(
+        (entry.warm_start(game, x0, t0), True) if is_predictor(entry) else (entry, False)
+        for entry in warm_start_entries(warm_start)
+    )
 
 
 def _warm_unknowns(game, options: SolverOptions, active, x0, t0, warm):

@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._equilibria import Equilibria, GuessStatus
+from ._solve import is_predictor, warm_start_entries
 from ._warm_starts import WarmStart, nearest_warm_starts
 
 WARM_STARTS = 2
@@ -62,7 +63,7 @@ def _rows(entry, index):
     """A warm start's rows `index`: trajectories sliced (as a `WarmStart`), a predictor
     (no trajectories: see `solve`'s `warm_start`) as it is, asked by each stage for its
     own states."""
-    if not hasattr(entry, "ts") and callable(getattr(entry, "warm_start", None)):
+    if is_predictor(entry):
         return entry
     try:
         ts, states, costates = (np.asarray(getattr(entry, f))[index] for f in ("ts", "states", "costates"))
@@ -87,18 +88,13 @@ def solve_in_stages(solve, game, x0, t0, guesses, G: int, warm_start, options, *
         return solve(game, x0, t0, guesses=guesses, warm_start=warm_start, options=plain, **kwargs)
     first = spread_subset(np.concatenate([x0, t0[:, None]], axis=1), m)
     rest = np.setdiff1d(np.arange(N), first)
-    if warm_start is None:
-        given = []
-    elif isinstance(warm_start, (list, tuple)) and not hasattr(warm_start, "ts"):
-        given = list(warm_start)
-    else:
-        given = [warm_start]
+    given = warm_start_entries(warm_start)
     W = len(given)
     one = solve(game, x0[first], t0[first], guesses=guesses, options=plain,
                 warm_start=[_rows(w, first) for w in given] or None, **kwargs)  # fmt: skip
     near = nearest_warm_starts(one, x0[rest], t0[rest], k=WARM_STARTS)
     two = solve(game, x0[rest], t0[rest], guesses=guesses, options=plain,
-                warm_start=[_rows(w, rest) for w in given] + near, **kwargs)  # fmt: skip
+                warm_start=[*(_rows(w, rest) for w in given), *near], **kwargs)  # fmt: skip
     # the columns of both: guesses (G), given warm starts (W), then (the second's only)
     # the nearest states', then branch completion and neighbours
     a = _with_columns(one, G + W, len(near))
