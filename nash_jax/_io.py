@@ -161,6 +161,20 @@ def load_equilibria(path: str | os.PathLike) -> tuple[Equilibria, dict[str, Any]
     with data:
         if "metadata" not in data.files:
             raise ValueError(f"{path} has no `metadata` entry: not written by nash-jax solve")
+        # every entry's CRC-32 first (`np.savez` stores them uncompressed, and a damaged
+        # `.npy` header would otherwise fail numpy's parser in its own ways), and no entry
+        # of an unknown name (a damaged name in the zip index would hide an entry, which
+        # the loader would then take for a field of an older version)
+        unknown = sorted(set(data.files) - set(FIELDS) - {"metadata", "guesses"})
+        if unknown:
+            raise ValueError(f"{path}: unreadable (unknown entries {unknown})")
+        try:
+            with zipfile.ZipFile(path) as archive:
+                damaged = archive.testzip()
+        except (OSError, EOFError, zipfile.BadZipFile, zlib.error, NotImplementedError, RuntimeError) as e:
+            raise ValueError(f"{path}: unreadable ({e})") from None
+        if damaged is not None:
+            raise ValueError(f"{path}: unreadable (entry {damaged!r} fails its CRC-32 check)")
         try:  # reading an entry inflates it: a damaged one fails here
             metadata = json.loads(str(data["metadata"]))
             if not isinstance(metadata, dict):
@@ -169,7 +183,10 @@ def load_equilibria(path: str | os.PathLike) -> tuple[Equilibria, dict[str, Any]
                 raise ValueError(f"unknown format {metadata.get('format')!r}, expected {FORMAT!r}")
             arrays = {name: data[name] for name in FIELDS if name in data.files}
             guesses = data["guesses"].tolist() if "guesses" in data.files else None
-        except (ValueError, OSError, EOFError, KeyError, zipfile.BadZipFile, zlib.error) as e:
+        # zipfile raises NotImplementedError for a damaged compression method and
+        # RuntimeError for a damaged flag that marks an entry encrypted
+        except (ValueError, OSError, EOFError, KeyError, zipfile.BadZipFile, zlib.error,
+                NotImplementedError, RuntimeError) as e:  # fmt: skip
             raise ValueError(f"{path}: unreadable ({e})") from None
     missing = [name for name in FIELDS if name not in arrays and name not in _DERIVED]
     if missing:
