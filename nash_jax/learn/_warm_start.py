@@ -20,7 +20,7 @@ from .._pmp import equilibrium_controls
 from .._solver._integrate import RK4, integrate_fixed
 from .._solver._warm_starts import WarmStart
 from .._x64 import enable_x64, float64_game
-from ._models import AbstractPolicyModel
+from ._models import AbstractPolicyModel, model_count
 
 STEPS = 120
 """RK4 steps of the roll-out on `[t0, T]` (every one saved): a multiple of `solve`'s
@@ -74,8 +74,6 @@ def model_warm_start(
     **Raises:** `ValueError` for a stack of models, a model of another state size, or bad
     `x0` / `t0`.
     """
-    from ._models import model_count
-
     if not isinstance(model, AbstractPolicyModel) or model_count(model) is not None:
         raise ValueError("model_warm_start: `model` must be one (unstacked) AbstractPolicyModel")
     enable_x64()
