@@ -10,6 +10,7 @@ for a state whose warm start does not converge.
 """
 
 import dataclasses
+import time
 from collections.abc import Callable
 
 import diffrax
@@ -53,6 +54,33 @@ class MPCResult(eqx.Module):
     iterations: Int[Array, "N K1"]
     collided: Bool[Array, " N"]
     collision_percent: Float[Array, ""]
+
+    def summary(self) -> dict:
+        """The loop's counts as plain numbers (for JSON): collision %, re-solves, those
+        converged and followed, states with an unconverged re-solve, Newton iterations per
+        re-solve."""
+        converged = np.asarray(self.converged)
+        return {
+            "collision_percent": float(self.collision_percent),
+            "re_solves": int(converged.size),
+            "re_solves_converged": int(converged.sum()),
+            "re_solves_followed": int(np.asarray(self.followed).sum()),
+            "states_with_an_unconverged_re_solve": int(np.sum(~converged.all(axis=1))),
+            "newton_iterations_per_re_solve": float(np.asarray(self.iterations).mean()),
+        }
+
+
+def progress_log(log: Callable[[str], None], every: int = 20) -> Callable[[int, int], None]:
+    """A `progress` callback for `mpc_closed_loop` that logs periods done, rate and ETA
+    every `every` periods (and after the last) through `log`."""
+    start = time.perf_counter()
+
+    def progress(done: int, total: int) -> None:
+        if done % every == 0 or done == total:
+            rate = done / (time.perf_counter() - start)
+            log(f"solver in the loop: period {done}/{total} ({rate:.2f} periods/s, ETA {(total - done) / rate:.0f} s)")
+
+    return progress
 
 
 @eqx.filter_jit

@@ -2,7 +2,9 @@
 and the report are written, the active learners grow by Alg. 1 within their budget, and
 a run killed mid-way resumes to exactly the records of an uninterrupted run."""
 
+import dataclasses
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -68,6 +70,41 @@ def test_every_unit_and_the_report_are_written(uninterrupted) -> None:
         assert (out / "report" / name).stat().st_size > 0
 
 
+def test_solver_in_the_loop_runs_from_every_test_state(dataset, uninterrupted) -> None:
+    root, game = dataset
+    out, summary = uninterrupted
+    loop = json.loads((out / "mpc" / "closed_loop.json").read_text())
+    assert loop["n_states"] == 6 and loop["re_solves"] == 6 * 100 and loop["dt"] == 0.03
+    assert loop["re_solves_converged"] == loop["re_solves"]
+    assert summary["solver_in_the_loop"] == loop
+    test = nash_jax.load_dataset(root, game)["test"]
+    with np.load(out / "mpc" / "closed_loop.npz") as z:
+        np.testing.assert_array_equal(z["states"][:, 0], test["x0"])
+        assert z["states"].shape == (6, 101, 4)
+        assert loop["collision_percent"] == pytest.approx(100.0 * z["collided"].mean())
+    assert "Solver in the loop" in (out / "report" / "RESULTS.md").read_text()
+
+
+def test_solver_in_the_loop_in_the_configuration(dataset, uninterrupted, tmp_path) -> None:
+    """A `config.json` written before `solver_in_the_loop` existed resumes as its default
+    (`True`); switching it is another configuration; an experiment without it has no row."""
+    root, game = dataset
+    out, _ = uninterrupted
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    config = json.loads((copy / "config.json").read_text())
+    assert config["config"].pop("solver_in_the_loop") is True
+    (copy / "config.json").write_text(json.dumps(config))
+    assert "solver_in_the_loop" in E.run_experiment(copy, root, game, CONFIG, log=lambda s: None)
+    without = dataclasses.replace(CONFIG, solver_in_the_loop=False)
+    with pytest.raises(ValueError, match="another configuration"):
+        E.run_experiment(copy, root, game, without, log=lambda s: None)
+    config["config"]["solver_in_the_loop"] = False
+    (copy / "config.json").write_text(json.dumps(config))
+    assert "solver_in_the_loop" not in E.run_experiment(copy, root, game, without, log=lambda s: None)
+    assert "Solver in the loop" not in (copy / "report" / "RESULTS.md").read_text()
+
+
 def test_active_state_records_pool_and_choices(uninterrupted) -> None:
     out, _ = uninterrupted
     models, state = E._load_active(out, CONFIG.runs)
@@ -115,6 +152,8 @@ def test_killed_experiment_resumes_to_the_same_records(dataset, uninterrupted, t
     monkeypatch.undo()
     E.run_experiment(out, root, game, CONFIG, log=lambda s: None)
     assert _records(out) == _records(out_ref)
+    loops = [json.loads((o / "mpc" / "closed_loop.json").read_text()) for o in (out, out_ref)]
+    assert [{k: v for k, v in r.items() if k != "seconds"} for r in loops][0] == {k: v for k, v in loops[1].items() if k != "seconds"}
     assert sorted(p.name for p in (out / "active").iterdir()) == sorted(p.name for p in (out_ref / "active").iterdir())
 
 

@@ -86,6 +86,19 @@ def test_evaluate_writes_json_and_figure(trained, patched, capsys) -> None:
     assert "collision %" in capsys.readouterr().out
 
 
+def test_evaluate_with_the_solver_in_the_loop(trained, patched, tmp_path, capsys) -> None:
+    _, out = trained
+    dest = tmp_path / "evaluation"
+    argv = ["evaluate", "--model", str(out), "--data", str(patched), "--out", str(dest), "--dt", "0.3"]
+    assert cli.main([*argv, "--solver-in-the-loop"]) == 0
+    loop = json.loads((dest / "evaluation.json").read_text())["solver_in_the_loop"]
+    assert loop["re_solves"] == 6 * 10 and loop["re_solves_converged"] == 60
+    assert loop["collision_percent"] in [100.0 * k / 6 for k in range(7)]
+    assert "solver in the loop: collision %" in capsys.readouterr().out
+    assert cli.main(argv) == 0
+    assert "solver_in_the_loop" not in json.loads((dest / "evaluation.json").read_text())
+
+
 def test_bad_input_exits_2(trained, patched, tmp_path, capsys) -> None:
     _, out = trained
     assert cli.main(["train", "--help"]) == 0 and cli.main(["evaluate", "--help"]) == 0

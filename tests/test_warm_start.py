@@ -248,6 +248,49 @@ def test_a_models_warm_start_is_its_closed_loop_from_each_state(game) -> None:
     assert np.all(np.asarray(ws.costates) == 0) and np.all(np.asarray(ws.source) == -1)
 
 
+def test_a_stacks_warm_starts_are_each_models_own(game) -> None:
+    """`stacked_model_warm_start`: row `m * G + g` is model `m`'s `model_warm_start` from
+    its own state `x0[m, g]` (two networks of different initialisations)."""
+    import jax
+
+    from nash_jax.learn import make_models, model_warm_start, unstack_models
+    from nash_jax.learn import stacked_model_warm_start
+
+    models = make_models("costate", game, None, jax.random.split(jax.random.key(3), 2))
+    x0 = np.stack([X0[:3], X0[1:]])
+    t0 = np.array([[0.0, 0.5, 1.0], [2.0, 0.0, 0.3]])
+    stacked = stacked_model_warm_start(models, game, x0, t0)
+    for m, model in enumerate(unstack_models(models)):
+        own = model_warm_start(model, game, x0[m], t0[m])
+        for a, b in zip(jax.tree.leaves(own), jax.tree.leaves(jax.tree.map(lambda a: a[3 * m : 3 * m + 3], stacked))):
+            # float32 networks: their rounding may depend on the batching
+            np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="stacked_model_warm_start"):
+        stacked_model_warm_start(models, game, x0[:1], t0[:1])
+
+
+def test_active_learnings_games_start_from_their_own_runs_network(game) -> None:
+    """Active learning's warm starts (`ActiveOptions.warm_start`): each picked game's row is
+    its own run's network's roll-out from its own `(x0, t0)`, whatever the order of the
+    games and however many each run has (run 2 has none)."""
+    import jax
+
+    from nash_jax.learn import make_models, model_warm_start, unstack_models
+    from nash_jax.learn._active import _run_warm_starts
+
+    models = make_models("costate", game, None, jax.random.split(jax.random.key(4), 3))
+    games = [(1, 7, 0.5), (0, 2, 0.0), (1, 3, 1.5)]
+    t0 = np.array([g[2] for g in games])
+    warm = _run_warm_starts(models, game, games, X0[:3], t0, per_run=2)
+    nets = unstack_models(models)
+    for k, (r, _, _) in enumerate(games):
+        own = model_warm_start(nets[r], game, X0[k : k + 1], t0[k : k + 1])
+        # the networks evaluate in float32, whose rounding depends on the batch's shape;
+        # a row of another game or run differs by far more
+        np.testing.assert_allclose(np.asarray(warm.states)[k], np.asarray(own.states)[0], rtol=1e-6)
+        np.testing.assert_allclose(np.asarray(warm.costates)[k], np.asarray(own.costates)[0], rtol=1e-5, atol=1e-6)
+
+
 @pytest.mark.parametrize("bad", ["a stack", "x0 of another size", "t0 past T"])
 def test_model_warm_start_refuses_bad_input(game, bad) -> None:
     from nash_jax.learn import model_warm_start, stack_models

@@ -56,6 +56,8 @@ def register(sub) -> None:
                    help="comma-separated subset of value,static,active")  # fmt: skip
     e.add_argument("--seed", type=int, default=0)
     e.add_argument("--max-epochs", type=_positive_int, default=10000)
+    e.add_argument("--no-solver-in-the-loop", action="store_true",
+                   help="skip the receding-horizon Nash control row (the game re-solved every period)")  # fmt: skip
     e.set_defaults(handler=_experiment)
 
     r = sub.add_parser(
@@ -97,7 +99,7 @@ def _experiment(args) -> int:
 
     try:
         config = ExperimentConfig(sizes=args.sizes, runs=args.runs, methods=args.methods, seed=args.seed,
-                                  max_epochs=args.max_epochs)  # fmt: skip
+                                  max_epochs=args.max_epochs, solver_in_the_loop=not args.no_solver_in_the_loop)  # fmt: skip
     except ValueError as e:
         raise _UsageError(str(e)) from None
     return _run(args.out, args.data, config)

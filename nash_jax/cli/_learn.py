@@ -70,7 +70,9 @@ def register(sub) -> None:
         description="Roll out every trained model in closed loop from the test split's "
         "initial states (u_i = clip(0.5 lambda_hat_i[v_i], -5, 10), dt = 0.03 s over "
         "[0, T]), count collisions, and measure the co-state error at current time "
-        "against the BVP solutions; write JSON and the paper's Fig. 4.",
+        "against the BVP solutions; write JSON and the paper's Fig. 4. With "
+        "--solver-in-the-loop, also the receding-horizon Nash control of the same states "
+        "(the game re-solved from the current state every control period) as a row of both.",
     )
     e.add_argument("--model", type=Path, required=True, help="directory written by `nash-jax train` (or its models.eqx)")
     e.add_argument("--data", type=Path, required=True, help="dataset directory")
@@ -79,6 +81,8 @@ def register(sub) -> None:
     e.add_argument("--dt", type=_positive_float, default=0.03, help="control period in s (default 0.03)")
     e.add_argument("--max-panels", type=_positive_int, default=20,
                    help="models drawn in the figure besides the ground truth (default 20)")  # fmt: skip
+    e.add_argument("--solver-in-the-loop", action="store_true",
+                   help="also re-solve the game every period from the current state (nash_jax.mpc_closed_loop)")  # fmt: skip
     e.set_defaults(handler=_evaluate)
 
 
@@ -317,9 +321,16 @@ def _evaluate(args: argparse.Namespace) -> int:
         },
         "timing_s": {"closed_loop_first_call_incl_compile": first, "closed_loop_after_compile": again},
     }
+    loop = None
+    if args.solver_in_the_loop:
+        from .._mpc import mpc_closed_loop, progress_log
+
+        t = time.perf_counter()
+        loop = mpc_closed_loop(game, x0, args.dt, progress=progress_log(lambda line: print(line, flush=True)))
+        report["solver_in_the_loop"] = {**loop.summary(), "seconds": time.perf_counter() - t}
     _write_json(out / EVALUATION_FILE, report)
     _figure(out / FIGURE_FILE, split["states"], truth_collided, np.asarray(result.states), np.asarray(result.collided),
-            game, header["kind"], pct, args.max_panels)  # fmt: skip
+            game, header["kind"], pct, args.max_panels, loop)  # fmt: skip
     print(f"{header['kind']} models x {M} on {args.split} ({x0.shape[0]} states): collision % mean "
           f"{pct.mean():.2f} (per model min {pct.min():.2f}, max {pct.max():.2f}); ground truth "
           f"{report['ground_truth_collision_percent']:.2f}")  # fmt: skip
@@ -327,6 +338,10 @@ def _evaluate(args: argparse.Namespace) -> int:
     print("co-state MSE at current time (mean over models): " + "; ".join(
         f"player {i + 1}: d {mean[i, 0]:.4g}, v {mean[i, 1]:.4g}" for i in range(mean.shape[0])))  # fmt: skip
     print(f"closed loop: {first:.2f} s first call (incl. compile), {again:.3f} s after compile")
+    if loop is not None:
+        r = report["solver_in_the_loop"]
+        print(f"solver in the loop: collision % {r['collision_percent']:.2f}; {r['re_solves_converged']} of "
+              f"{r['re_solves']} re-solves converged; {r['seconds']:.1f} s")  # fmt: skip
     print(f"wrote {out / EVALUATION_FILE}, {out / FIGURE_FILE}")
     return 0
 
@@ -350,9 +365,10 @@ def _check_train_summary(model_path: Path, header: dict) -> None:
             )
 
 
-def _figure(path, truth_states, truth_collided, states, collided, game, kind, pct, max_panels) -> None:
-    """The paper's Fig. 4: test trajectories in `(d_1, d_2)` from the ground truth and from
-    each model, collisions in red, the collision zone grey."""
+def _figure(path, truth_states, truth_collided, states, collided, game, kind, pct, max_panels, loop=None) -> None:
+    """The paper's Fig. 4: test trajectories in `(d_1, d_2)` from the ground truth, from
+    each model and (`loop`, an `MPCResult`) from the solver in the loop, collisions in red,
+    the collision zone grey."""
     from matplotlib.figure import Figure
     from matplotlib.patches import Rectangle
 
@@ -361,6 +377,9 @@ def _figure(path, truth_states, truth_collided, states, collided, game, kind, pc
     panels = [("ground truth (BVP)", np.asarray(truth_states), np.asarray(truth_collided))]
     for m in range(min(states.shape[0], max_panels)):
         panels.append((f"{kind} model {m} ({pct[m]:.1f}% coll.)", states[m], collided[m]))
+    if loop is not None:
+        panels.append((f"solver in the loop ({float(loop.collision_percent):.1f}% coll.)",
+                       np.asarray(loop.states), np.asarray(loop.collided)))  # fmt: skip
     cols = min(len(panels), 4 if len(panels) <= 8 else 7)
     rows = -(-len(panels) // cols)
     fig = Figure(figsize=(2.6 * cols, 2.6 * rows), dpi=110)

@@ -6,7 +6,8 @@
 - Training: `TrainOptions`, `TrainHistory`, `train`, `train_many`, `training_loss`,
   `validation_error`.
 - Evaluation: `closed_loop` (`ClosedLoopResult`), `costate_error`.
-- Warm starts for `solve`: `model_warm_start` (also `solve(..., warm_start=model)`).
+- Warm starts for `solve`: `model_warm_start` (also `solve(..., warm_start=model)`),
+  `stacked_model_warm_start` (each model of a stack from its own states).
 - Checkpoints: `save_models`, `load_models`.
 - Active learning (paper, Alg. 1): `acquisition_scores` (PMP compliance of predicted
   co-states), `acquisition_scores_many`, `compliance_score`, `ActiveOptions`,
@@ -51,4 +52,4 @@ from ._train import (
     training_loss as training_loss,
     validation_error as validation_error,
 )
-from ._warm_start import model_warm_start as model_warm_start
+from ._warm_start import model_warm_start as model_warm_start, stacked_model_warm_start as stacked_model_warm_start

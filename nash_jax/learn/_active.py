@@ -9,7 +9,8 @@ padded to a common capacity). One iteration, for every run `r` still below its b
    network, all runs in one compiled call);
 3. rank each drawn state by its best-scoring start time and take the best `picks` states
    (one game `(x0, t0*)` per state), plus `spare` more in rank order;
-4. solve all runs' picked games in one `nash_jax.solve` call (`t0 > 0` allowed); keep, in
+4. solve all runs' picked games in one `nash_jax.solve` call (`t0 > 0` allowed; with
+   `ActiveOptions.warm_start`, each game warm-started from its own run's network); keep, in
    rank order, the first converged ones up to the run's remaining budget; a game that
    did not converge is counted in `failed` and never enters a training set;
 5. remove the picked states from the run's pool (solved or not), add the kept solutions'
@@ -31,8 +32,10 @@ from .._solver._solve import SolverOptions, solve
 from ..data._grid import cost_to_go
 from ..data._structure import fit_costate_structure, trajectory_structure
 from ._acquisition import DEFAULT_STEPS, acquisition_scores_many
+from ._models import model_count
 from ._samples import TrainingSet, concatenate_sets, stack_sets, training_set
 from ._train import TrainOptions, train_many
+from ._warm_start import stacked_model_warm_start
 
 
 @dataclasses.dataclass(frozen=True)
@@ -43,12 +46,18 @@ class ActiveOptions:
     - `picks`: BVPs solved and added per iteration (paper: 10).
     - `spare`: extra ranked games solved per iteration to replace ones that fail.
     - `steps`: RK4 steps of the acquisition's roll-outs.
+    - `warm_start`: start each run's solves from its own co-state network
+      (`stacked_model_warm_start`; `solve` runs the cold search where that start does not
+      converge within `SolverOptions.warm_start_iterations`). Off by default: a start that
+      converges stands for its state without the cold search, so the kept equilibrium is
+      the one followed from the network's prediction, not the lowest the cold search finds.
     """
 
     candidates: int = 50
     picks: int = 10
     spare: int = 2
     steps: int = DEFAULT_STEPS
+    warm_start: bool = False
 
     def __post_init__(self):
         for name in ("candidates", "picks", "steps"):
@@ -220,7 +229,10 @@ def active_iteration(
         games += [(r, int(draws[r, c]), float(times[best_t[r, c]])) for c in take]
     x0 = pool_x0[[g[1] for g in games]]
     t0 = np.asarray([g[2] for g in games])
-    eq = solve(game, x0, t0, options=solver_options or SolverOptions())
+    warm = None
+    if options.warm_start:
+        warm = _run_warm_starts(models, game, games, x0, t0, options.picks + options.spare)
+    eq = solve(game, x0, t0, warm_start=warm, options=solver_options or SolverOptions())
     fresh = interpolated_samples(eq, game, times)
     converged = fresh["converged"]
     # fitted once here, so retraining never refits (trajectory_structure reads it)
@@ -251,6 +263,23 @@ def active_iteration(
     train_sets = training_sets(initial_sets, new_state, game, times, capacity)
     models, history = train_many(models, train_sets, validation_set, train_options)
     return models, new_state, history
+
+
+def _run_warm_starts(models, game, games, x0, t0, per_run: int):
+    """Each picked game's warm start from its own run's network: every run's games padded
+    to `per_run` (repeating its first; runs without games get the batch's first), rolled out
+    in one call, the rows of the picked games taken."""
+    R = model_count(models)
+    xs = np.broadcast_to(x0[0], (R, per_run, x0.shape[1])).copy()
+    ts = np.full((R, per_run), t0[0])
+    rows = np.zeros(len(games), np.int64)
+    for r in sorted({g[0] for g in games}):
+        ks = [k for k, g in enumerate(games) if g[0] == r]
+        pad = ks + [ks[0]] * (per_run - len(ks))
+        xs[r], ts[r] = x0[pad], t0[pad]
+        rows[ks] = r * per_run + np.arange(len(ks))
+    warm = stacked_model_warm_start(models, game, xs, ts)
+    return jax.tree.map(lambda a: a[rows], warm)
 
 
 def training_sets(initial_sets: TrainingSet, state: ActiveState, game, times, capacity) -> TrainingSet:

@@ -20,6 +20,9 @@ from .._solver._devices import device_mesh, map_over_devices
 from ._models import AbstractPolicyModel, model_count, require_intersection, stack_models
 from ._normalisation import DTYPE
 
+CONTROL_PERIOD = 0.03
+"""The paper's control period (s) of the closed loop (SPEC.md), the default `dt`."""
+
 
 class ClosedLoopResult(eqx.Module):
     """Closed-loop rollouts of `M` models from `N` initial states over `K` instants.
@@ -93,7 +96,7 @@ def closed_loop(
     game: AbstractGame,
     x0: Float[Array, "N state"],
     *,
-    dt: float = 0.03,
+    dt: float = CONTROL_PERIOD,
     t0: float = 0.0,
 ) -> ClosedLoopResult:
     """Roll out every model of a stack in closed loop from every initial state (module

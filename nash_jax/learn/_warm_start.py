@@ -27,8 +27,7 @@ STEPS = 120
 default segment count, so that its segment starts lie on the roll-out's points."""
 
 
-@eqx.filter_jit
-def _rollouts(model, game, x0, t0, steps: int):
+def _rollouts_of(model, game, x0, t0, steps: int):
     T = jnp.asarray(game.horizon, x0.dtype)
 
     def costate(x, t):
@@ -43,6 +42,50 @@ def _rollouts(model, game, x0, t0, steps: int):
         return ts, xs, jax.vmap(costate)(xs, ts)
 
     return jax.vmap(one)(x0, t0)
+
+
+_rollouts = eqx.filter_jit(_rollouts_of)
+
+
+@eqx.filter_jit
+def _stacked_rollouts(models, game, x0, t0, steps: int):
+    """`_rollouts` of each model of a stack `(M,)` from its own states `(M, G, n)`."""
+    return eqx.filter_vmap(lambda m, x, t: _rollouts_of(m, game, x, t, steps), in_axes=(eqx.if_array(0), 0, 0))(
+        models, x0, t0
+    )
+
+
+def stacked_model_warm_start(models: AbstractPolicyModel, game: AbstractGame, x0, t0) -> WarmStart:
+    """`model_warm_start` of every model of a stack from its own states, in one compiled
+    call (the active learners' solves: each run's games warm-started from its own network).
+
+    **Arguments:**
+    - `models`: a stack of `M` models (`stack_models`).
+    - `game`: the game.
+    - `x0`: states `(M, G, n)`, `G` per model.
+    - `t0`: their initial times `(M, G)` in `[0, T)`.
+
+    **Returns:** a `WarmStart` of `M * G` rows, model-major (row `m * G + g` is model `m`'s
+    roll-out from `x0[m, g]`).
+
+    **Raises:** `ValueError` for an unstacked model or shapes that do not match.
+    """
+    M = model_count(models) if isinstance(models, AbstractPolicyModel) else None
+    if M is None:
+        raise ValueError("stacked_model_warm_start: `models` must be a stack of AbstractPolicyModels")
+    enable_x64()
+    game = float64_game(game)
+    x0 = np.asarray(x0, dtype=float)
+    t0 = np.asarray(t0, dtype=float)
+    T = float(np.asarray(game.horizon))
+    if x0.ndim != 3 or x0.shape[0] != M or x0.shape[2] != game.state_dim or not np.all(np.isfinite(x0)):
+        raise ValueError(f"stacked_model_warm_start: `x0` must be finite with shape ({M}, G, {game.state_dim}), got {x0.shape}")
+    if t0.shape != x0.shape[:2] or not np.all((t0 >= 0) & (t0 < T)):
+        raise ValueError(f"stacked_model_warm_start: `t0` must have shape {x0.shape[:2]} with entries in [0, {T:g})")
+    ts, states, costates = _stacked_rollouts(models, game, jnp.asarray(x0), jnp.asarray(t0), STEPS)
+    rows = M * x0.shape[1]
+    flat = lambda a: a.reshape(rows, *a.shape[2:])  # noqa: E731
+    return WarmStart(flat(ts), flat(states), flat(costates), jnp.full(rows, -1))
 
 
 def model_warm_start(

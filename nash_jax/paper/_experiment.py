@@ -14,8 +14,13 @@ Layout of an experiment directory `OUT`:
 - `active/iter-<k>.eqx`, `active/iter-<k>.npz`: the active learners after iteration `k`
   (models, then the state as the commit marker), so the active chain resumes from its
   last finished iteration.
+- `mpc/closed_loop.json`, `mpc/closed_loop.npz`: the solver in the loop
+  (`ExperimentConfig.solver_in_the_loop`): `nash_jax.mpc_closed_loop` from every test
+  state with the models' control period, its collision % and every re-solve's
+  convergence (JSON, written last: the commit marker) and its trajectories (for Fig. 4).
+  It does not depend on the training sizes, so it runs once per experiment.
 - `report/`: `summary.json`, `RESULTS.md`, `fig3a_collisions.png`, `fig3b_costate_error.png`,
-  `fig4_trajectories.png`, rebuilt from `results/` at the end of every call.
+  `fig4_trajectories.png`, rebuilt from `results/` and `mpc/` at the end of every call.
 
 Each run `r` draws a permutation of the training pool (seeded by `(seed, r)`); the static
 training set of size `n` is its first `n` trajectories (nested across sizes, as the same
@@ -35,11 +40,12 @@ import jax
 import numpy as np
 
 from .._io import atomic_write as _atomic_write
+from .._mpc import mpc_closed_loop, progress_log
 from ..data._dataset import load_dataset
 from ..data._structure import trajectory_structure
 from ..learn import _active
 from ..learn._checkpoint import load_models, save_models
-from ..learn._closed_loop import closed_loop, costate_error
+from ..learn._closed_loop import CONTROL_PERIOD, closed_loop, costate_error
 from ..learn._models import make_models
 from ..learn._samples import stack_sets, training_set
 from ..learn._train import TrainOptions, train_many
@@ -63,6 +69,9 @@ class ExperimentConfig:
     - `candidates`, `picks`, `spare`: Alg. 1 (`ActiveOptions`).
     - `figure_size`: the size whose trajectories Fig. 4 draws (default: 250 if run, else
       the largest).
+    - `solver_in_the_loop`: also run receding-horizon Nash control (the game re-solved
+      every control period, `nash_jax.mpc_closed_loop`) from the test states: the fourth
+      row of Fig. 3 / 4, the closed loop no network approximates.
     """
 
     sizes: tuple[int, ...] = (50, 100, 150, 200, 250, 300)
@@ -75,6 +84,7 @@ class ExperimentConfig:
     picks: int = 10
     spare: int = 2
     figure_size: int | None = None
+    solver_in_the_loop: bool = True
 
     def __post_init__(self):
         sizes = tuple(int(s) for s in self.sizes)
@@ -280,6 +290,31 @@ def _active_chain(out: Path, ctx: _Context, config: ExperimentConfig, log) -> No
             log(f"active {target}: collision % median {np.median(record['collision_percent']):.2f}")
 
 
+MPC_RECORD = Path("mpc") / "closed_loop.json"
+MPC_TRAJECTORIES = Path("mpc") / "closed_loop.npz"
+
+
+def _mpc_unit(out: Path, ctx: _Context, log) -> None:
+    """The solver in the loop from every test state (`mpc_closed_loop`, the models'
+    control period), unless already recorded: its trajectories, then its record."""
+    if (out / MPC_RECORD).exists():
+        return
+    x0 = np.asarray(ctx.test["x0"], float)
+    log(f"solver in the loop: {len(x0)} test states, re-solved every {CONTROL_PERIOD:g} s")
+    t = time.perf_counter()
+    r = mpc_closed_loop(ctx.game, x0, CONTROL_PERIOD, progress=progress_log(log))
+    seconds = time.perf_counter() - t
+    buf = io.BytesIO()
+    np.savez(buf, states=np.asarray(r.states), collided=np.asarray(r.collided))
+    (out / MPC_TRAJECTORIES).parent.mkdir(parents=True, exist_ok=True)
+    _atomic_write(out / MPC_TRAJECTORIES, buf.getvalue())
+    record = {"method": "solver in the loop", "dt": CONTROL_PERIOD, "n_states": int(x0.shape[0]),
+              **r.summary(), "seconds": seconds}  # fmt: skip
+    _write_json(out / MPC_RECORD, record)
+    log(f"solver in the loop: collision % {record['collision_percent']:.2f}, {record['re_solves_converged']} of "
+        f"{record['re_solves']} re-solves converged, {seconds:.0f} s")  # fmt: skip
+
+
 def run_experiment(out, data_dir, game, config: ExperimentConfig = ExperimentConfig(), *, log=print) -> dict:
     """Run (or resume) the experiment and write its report (module docstring).
 
@@ -306,7 +341,8 @@ def run_experiment(out, data_dir, game, config: ExperimentConfig = ExperimentCon
     cfg_path = out / "config.json"
     if cfg_path.exists():
         old = json.loads(cfg_path.read_text())
-        if old.get("config") != header["config"] or old.get("dataset_manifest_sha256") != ctx.manifest_sha:
+        # a field added since `old` was written counts as its default
+        if {**ExperimentConfig().to_json(), **old.get("config", {})} != header["config"] or old.get("dataset_manifest_sha256") != ctx.manifest_sha:
             raise ValueError(
                 f"experiment: {out} holds an experiment with another configuration or dataset "
                 f"({old.get('config')} on {old.get('data_dir')}); use another --out"
@@ -326,5 +362,7 @@ def run_experiment(out, data_dir, game, config: ExperimentConfig = ExperimentCon
                 f"{rec['seconds']:.0f} s")  # fmt: skip
     if "active" in config.methods:
         _active_chain(out, ctx, config, log)
+    if config.solver_in_the_loop:
+        _mpc_unit(out, ctx, log)
     summary = write_report(out, ctx, config, wall_seconds=time.perf_counter() - start)
     return summary

@@ -13,6 +13,7 @@ from scipy import stats
 
 from .._io import atomic_write as _atomic_write
 from ..data._grid import collisions
+from ._experiment import MPC_RECORD, MPC_TRAJECTORIES
 
 _COLORS = {"value": "tab:blue", "static": "tab:green", "active": "tab:orange"}
 _LABELS = {"value": "value network", "static": "co-state network (static)", "active": "co-state network (active)"}
@@ -89,6 +90,10 @@ def plot_collisions(summary: dict, path: Path) -> None:
             if key in r and np.isfinite(r[key]):
                 ax.text(r["size"], top * dy, f"{r[key]:.2g}", color=color, ha="center", fontsize=8,
                         fontweight="bold" if r[key] < 0.05 else "normal")  # fmt: skip
+    loop = summary.get("solver_in_the_loop")
+    if loop is not None:
+        ax.axhline(loop["collision_percent"], color="k", ls="--", lw=1.0,
+                   label=f"solver in the loop (re-solved every {loop['dt']:g} s)")  # fmt: skip
     ax.set_xlabel("training data size (BVP solutions)")
     ax.set_ylabel("collision % (test set, closed loop)")
     ax.set_title("p-values: green value > static, orange static > active (bold < 0.05)", fontsize=9)
@@ -154,6 +159,13 @@ def _markdown(summary: dict, config, wall_seconds: float, work_seconds: float) -
     for r in summary["rows"]:
         lines.append(f"| {r['size']} | {cell(r, 'value')} | {cell(r, 'static')} | {cell(r, 'active')} | "
                      f"{p(r, 'p_value_vs_static')} | {p(r, 'p_static_vs_active')} |")  # fmt: skip
+    loop = summary.get("solver_in_the_loop")
+    if loop is not None:
+        lines += ["", f"Solver in the loop (the game re-solved from the current state every {loop['dt']:g} s, "
+                  f"`nash_jax.mpc_closed_loop`, {loop['n_states']} test states): collision "
+                  f"{loop['collision_percent']:.2f} %; {loop['re_solves_converged']} of {loop['re_solves']} "
+                  f"re-solves converged, {loop['newton_iterations_per_re_solve']:.2f} Newton iterations per "
+                  f"re-solve; {loop['seconds']:.0f} s."]  # fmt: skip
     lines += ["", "Co-state MSE on the test split (mean over runs; lambda_1[d_1], lambda_1[v_1], lambda_2[d_2], lambda_2[v_2]):", "",
               "| size | value | static | active |", "|---|---|---|---|"]  # fmt: skip
     for r in summary["rows"]:
@@ -179,6 +191,9 @@ def write_report(out: Path, ctx, config, *, wall_seconds: float) -> dict:
     summary = summarise(records, config.sizes)
     work = float(sum(r.get("seconds", 0.0) for r in records.values()))
     summary.update(config=config.to_json(), wall_seconds_this_call=wall_seconds, work_seconds=work)
+    loop_path = out / MPC_RECORD
+    if config.solver_in_the_loop and loop_path.exists():
+        summary["solver_in_the_loop"] = json.loads(loop_path.read_text())
     plot_collisions(summary, report / "fig3a_collisions.png")
     plot_costate_errors(summary, report / "fig3b_costate_error.png")
     size = config.figure_size or (250 if 250 in config.sizes else config.sizes[-1])
@@ -191,6 +206,9 @@ def write_report(out: Path, ctx, config, *, wall_seconds: float) -> dict:
             first = jax.tree.map(lambda a: a[:1] if eqx.is_array(a) else a, models)
             cl = closed_loop(first, ctx.game, ctx.test["x0"])
             panels.append((f"{_LABELS[method]}, size {size}, run 0", np.asarray(cl.states)[0], np.asarray(cl.collided)[0]))
+    if "solver_in_the_loop" in summary:
+        with np.load(out / MPC_TRAJECTORIES) as z:
+            panels.append((f"solver in the loop (every {summary['solver_in_the_loop']['dt']:g} s)", z["states"], z["collided"]))
     plot_trajectory_panels(panels, zone, report / "fig4_trajectories.png")
     _atomic_write(report / "summary.json", (json.dumps(summary, indent=1) + "\n").encode())
     _atomic_write(report / "RESULTS.md", _markdown(summary, config, wall_seconds, work).encode())
