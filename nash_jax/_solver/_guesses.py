@@ -9,7 +9,7 @@ from jaxtyping import Array, Float
 from .._game import AbstractGame
 from .._pmp import control_owners, terminal_costates
 from ._integrate import RK4, integrate_fixed, pack
-from ._linear import solve_small
+from ._linear import solve_lane
 from ._shooting import ShootingUnknowns
 
 
@@ -63,7 +63,7 @@ def constant_control_guess(
             mismatch = dl[np.asarray(own)] - bi @ lam  # (m_i,)
             gram = bi @ bi.T
             scale = jnp.trace(gram) / len(own)
-            coeff = solve_small(gram + 1e-12 * scale * jnp.eye(len(own)), mismatch)
+            coeff = solve_lane(gram + 1e-12 * scale * jnp.eye(len(own)), mismatch)
             rows.append(lam + coeff @ bi)
         return jnp.stack(rows)
 

@@ -1,4 +1,4 @@
-"""Small dense linear solves in XLA's own operations (no LAPACK call).
+"""Per-lane dense linear solves, and one in XLA's own operations (no LAPACK call).
 
 `jnp.linalg.solve` lowers to LAPACK's `getrf` / `getrs`; under `vmap` it is one batched
 custom call, which jaxlib 0.10 splits over XLA:CPU's intra-op thread pool and then waits
@@ -9,12 +9,35 @@ in use. It was seen on `solve` of 256 states of the 3-player intersection on two
 devices (a `gdb` backtrace: both device programs in `lapack_dgetrf_ffi` ->
 `jax::ParallelBatchMap` -> `BlockingCounter::Wait`). The systems the solver solves per
 lane are small (the condensed shooting system: the co-state entries at `t0`; a player's
-control Gram matrix), so Gaussian elimination written out over their columns costs no
-more than the LAPACK call and never leaves the program.
+control Gram matrix), so Gaussian elimination written out over their columns
+(`solve_small`) never leaves the program. `solve_lane` uses it above `LAPACK_MAX_SIZE`,
+where the fan-out can happen at `solve`'s batch sizes; below, LAPACK, whose results do not
+depend on how lanes are batched (the written-out elimination's roundoff does: XLA
+vectorises it differently for other batch shapes).
 """
 
 import jax.numpy as jnp
 from jaxtyping import Array, Float
+
+LAPACK_MAX_SIZE = 4
+"""`solve_lane` keeps `jnp.linalg.solve` for systems up to this size. jaxlib fans a batched
+LAPACK call out over the thread pool only when the batch's work, `batch x (2/3) n^3`
+flops, reaches 2e5 (`kMinWorkPerTask` of its `lapack_kernels.cc`): for `n <= 4` that takes
+more than 4 600 lanes per device, beyond `solve`'s lane blocks (`batch_size` 512 by
+default), and LAPACK's per-matrix arithmetic does not depend on the batch, so results do
+not depend on the device count or the packing of lanes (tests/test_sharding.py)."""
+
+
+def solve_lane(a: Float[Array, "n n"], b: Float[Array, " n"]) -> Float[Array, " n"]:
+    """One lane's dense solve `a x = b`: `jnp.linalg.solve` for `n <= LAPACK_MAX_SIZE`,
+    else `solve_small` (module docstring: a larger batched LAPACK call can deadlock
+    several CPU devices).
+
+    **Arguments:** `a (n, n)`, `b (n,)`. **Returns:** `x (n,)`.
+    """
+    if a.shape[-1] <= LAPACK_MAX_SIZE:
+        return jnp.linalg.solve(a, b)
+    return solve_small(a, b)
 
 
 def solve_small(a: Float[Array, "n n"], b: Float[Array, " n"]) -> Float[Array, " n"]:

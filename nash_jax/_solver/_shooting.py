@@ -9,7 +9,7 @@ from jaxtyping import Array, Float, Scalar
 from .._game import AbstractGame
 from .._pmp import equilibrium_controls, terminal_costates
 from ._integrate import segment_flow, segment_flow_and_jacobian, segment_trajectory, unpack
-from ._linear import solve_small
+from ._linear import solve_lane
 
 
 class ShootingUnknowns(eqx.Module):
@@ -262,6 +262,6 @@ class ShootingLinearisation(eqx.Module):
         s0 = jnp.zeros(self.jacs.shape[-1], defects.dtype)
         s_last, s_rest = jax.lax.scan(propagate, s0, (self.jacs[:-1], defects))
         k = terminal + self.c_jac @ (self.jacs[-1] @ s_last)
-        a = solve_small(self.K, -k)  # not jnp.linalg.solve: see _linear.py
+        a = solve_lane(self.K, -k)  # see _linear.py
         dnodes = jnp.einsum("jdp,p->jd", self.S_rest, a) + s_rest
         return ShootingUnknowns(a, dnodes)
