@@ -71,6 +71,13 @@ def options_metadata(options: Any) -> dict[str, Any]:
     return {f.name: _jsonable(getattr(options, f.name)) for f in dataclasses.fields(options)}
 
 
+def atomic_savez(path: Path, **arrays) -> None:
+    """`np.savez` of `arrays` to `path`, written atomically (`atomic_write`)."""
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    atomic_write(Path(path), buf.getvalue())
+
+
 def atomic_write(path: Path, data: bytes) -> None:
     """`data` to `path` via a temporary file in the same directory, fsync and `os.replace`
     (a reader sees the old file or the new one, never a partial one)."""
@@ -131,9 +138,7 @@ def save_equilibria(
         **_jsonable(extra or {}),
     }
     arrays["metadata"] = np.asarray(json.dumps(metadata))
-    buf = io.BytesIO()
-    np.savez(buf, **arrays)
-    atomic_write(path, buf.getvalue())
+    atomic_savez(path, **arrays)
     return path
 
 

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .._io import atomic_write as _atomic_write, game_metadata
+from .._io import atomic_savez, atomic_write as _atomic_write, game_metadata
 from ..games._intersection import intersection_from_params
 
 MODEL_FILE = "models.eqx"
@@ -244,12 +244,8 @@ def _train(args: argparse.Namespace) -> int:
         **{k: summary[k] for k in ("command", "kind", "runs", "seed", "options", "data")},
         "game": game_metadata(game),
     })  # fmt: skip
-    import io
-
-    buffer = io.BytesIO()
-    np.savez(buffer, train_loss=np.asarray(history.train_loss), validation=np.asarray(history.validation),
-             epochs=epochs)  # fmt: skip
-    _atomic_write(args.out / HISTORY_FILE, buffer.getvalue())
+    atomic_savez(args.out / HISTORY_FILE, train_loss=np.asarray(history.train_loss),
+                 validation=np.asarray(history.validation), epochs=epochs)  # fmt: skip
     _write_json(args.out / TRAIN_FILE, summary)
     progress_file.unlink(missing_ok=True)  # the run is complete: nothing to resume
 

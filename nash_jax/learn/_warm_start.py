@@ -73,19 +73,34 @@ def stacked_model_warm_start(models: AbstractPolicyModel, game: AbstractGame, x0
     M = model_count(models) if isinstance(models, AbstractPolicyModel) else None
     if M is None:
         raise ValueError("stacked_model_warm_start: `models` must be a stack of AbstractPolicyModels")
-    enable_x64()
-    game = float64_game(game)
-    x0 = np.asarray(x0, dtype=float)
-    t0 = np.asarray(t0, dtype=float)
-    T = float(np.asarray(game.horizon))
-    if x0.ndim != 3 or x0.shape[0] != M or x0.shape[2] != game.state_dim or not np.all(np.isfinite(x0)):
-        raise ValueError(f"stacked_model_warm_start: `x0` must be finite with shape ({M}, G, {game.state_dim}), got {x0.shape}")
-    if t0.shape != x0.shape[:2] or not np.all((t0 >= 0) & (t0 < T)):
-        raise ValueError(f"stacked_model_warm_start: `t0` must have shape {x0.shape[:2]} with entries in [0, {T:g})")
+    game, x0, t0 = _checked("stacked_model_warm_start", models, game, x0, t0, f"{M}, G", stacked=True)
     ts, states, costates = _stacked_rollouts(models, game, jnp.asarray(x0), jnp.asarray(t0), STEPS)
     rows = M * x0.shape[1]
     flat = lambda a: a.reshape(rows, *a.shape[2:])  # noqa: E731
     return WarmStart(flat(ts), flat(states), flat(costates), jnp.full(rows, -1))
+
+
+def _checked(name: str, model, game, x0, t0, lead: str, *, stacked: bool):
+    """The float64 game and `x0`, `t0` as float arrays, `t0` broadcast to `x0`'s leading
+    shape (`(N,)`; for a stack of `M` models `(M, G)`, which `t0` must have); `ValueError`
+    naming `name` for a model of another player count, a non-finite `x0` or one of
+    another shape (`(lead, n)`), or a `t0` outside `[0, T)` or of another shape."""
+    enable_x64()
+    game = float64_game(game)
+    n = game.state_dim
+    x0 = np.asarray(x0, dtype=float)
+    M = model_count(model) if stacked else None
+    if x0.ndim != (3 if stacked else 2) or x0.shape[-1] != n or (stacked and x0.shape[0] != M) or not np.all(np.isfinite(x0)):
+        raise ValueError(f"{name}: `x0` must be finite with shape ({lead}, {n}), got {x0.shape}")
+    if len(model.player_states) != game.n_players:
+        raise ValueError(f"{name}: `model` is for {len(model.player_states)} players, `game` has {game.n_players}")
+    T = float(np.asarray(game.horizon))
+    t0 = np.asarray(t0, dtype=float)
+    shapes = (x0.shape[:-1],) if stacked else ((), x0.shape[:-1])
+    if t0.shape not in shapes or not np.all((t0 >= 0) & (t0 < T)):
+        allowed = f"{x0.shape[:-1]}" if stacked else f"a scalar or {x0.shape[:-1]}"
+        raise ValueError(f"{name}: `t0` must be {allowed} in [0, T) = [0, {T:g})")
+    return game, x0, np.broadcast_to(t0, x0.shape[:-1])
 
 
 def model_warm_start(
@@ -119,22 +134,6 @@ def model_warm_start(
     """
     if not isinstance(model, AbstractPolicyModel) or model_count(model) is not None:
         raise ValueError("model_warm_start: `model` must be one (unstacked) AbstractPolicyModel")
-    enable_x64()
-    game = float64_game(game)
-    n = game.state_dim
-    x0 = np.asarray(x0, dtype=float)
-    if x0.ndim != 2 or x0.shape[1] != n or not np.all(np.isfinite(x0)):
-        raise ValueError(f"model_warm_start: `x0` must be finite with shape (N, {n}), got {x0.shape}")
-    if len(model.player_states) != game.n_players:
-        raise ValueError(
-            f"model_warm_start: `model` is for {len(model.player_states)} players, `game` has "
-            f"{game.n_players}"
-        )
-    N = x0.shape[0]
-    T = float(np.asarray(game.horizon))
-    t0 = np.asarray(t0, dtype=float)
-    if t0.shape not in ((), (N,)) or not np.all((t0 >= 0) & (t0 < T)):
-        raise ValueError(f"model_warm_start: `t0` must be a scalar or ({N},) in [0, T) = [0, {T:g})")
-    t0 = np.broadcast_to(t0, (N,))
+    game, x0, t0 = _checked("model_warm_start", model, game, x0, t0, "N", stacked=False)
     ts, states, costates = _rollouts(model, game, jnp.asarray(x0), jnp.asarray(t0), STEPS)
-    return WarmStart(ts, states, costates, jnp.full(N, -1))
+    return WarmStart(ts, states, costates, jnp.full(x0.shape[0], -1))

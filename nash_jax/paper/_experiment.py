@@ -31,7 +31,6 @@ warm-started.
 
 import dataclasses
 import hashlib
-import io
 import json
 import time
 from pathlib import Path
@@ -39,7 +38,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from .._io import atomic_write as _atomic_write
+from .._io import atomic_savez, atomic_write as _atomic_write
 from .._mpc import mpc_closed_loop, progress_log
 from ..data._dataset import load_dataset
 from ..data._structure import trajectory_structure
@@ -217,9 +216,7 @@ def _save_active(out: Path, models, state: _active.ActiveState) -> None:
         arrays[f"chosen/{r}"] = np.asarray(chosen, dtype=float).reshape(-1, 2)
         for key, a in (samples or {}).items():
             arrays[f"samples/{r}/{key}"] = a
-    buf = io.BytesIO()
-    np.savez(buf, **arrays)
-    _atomic_write(out / "active" / f"iter-{k:03d}.npz", buf.getvalue())
+    atomic_savez(out / "active" / f"iter-{k:03d}.npz", **arrays)
 
 
 def _load_active(out: Path, runs: int):
@@ -304,10 +301,8 @@ def _mpc_unit(out: Path, ctx: _Context, log) -> None:
     t = time.perf_counter()
     r = mpc_closed_loop(ctx.game, x0, CONTROL_PERIOD, progress=progress_log(log))
     seconds = time.perf_counter() - t
-    buf = io.BytesIO()
-    np.savez(buf, states=np.asarray(r.states), collided=np.asarray(r.collided))
     (out / MPC_TRAJECTORIES).parent.mkdir(parents=True, exist_ok=True)
-    _atomic_write(out / MPC_TRAJECTORIES, buf.getvalue())
+    atomic_savez(out / MPC_TRAJECTORIES, states=np.asarray(r.states), collided=np.asarray(r.collided))
     record = {"method": "solver in the loop", "dt": CONTROL_PERIOD, "n_states": int(x0.shape[0]),
               **r.summary(), "seconds": seconds}  # fmt: skip
     _write_json(out / MPC_RECORD, record)
