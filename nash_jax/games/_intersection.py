@@ -103,7 +103,8 @@ class IntersectionGame(AbstractCollisionGame):
         # Everyone cruises, or one player brakes while the others speed up; then one
         # player goes first while the others brake, for each player. (On the three-player
         # states of tests/test_3_players.py the second family converged on none of
-        # them, the first on all.)
+        # them, the first on all.) On Latin-hypercube states of the box these tiers miss
+        # lower equilibria on many states (docs/BENCHMARKS.md, "The catalogue"): open.
         P = self.n_players
         first = jnp.stack(
             [jnp.zeros(P)] + [jnp.full(P, 5.0).at[i].set(-5.0) for i in range(P)]
