@@ -114,9 +114,10 @@ def _variational_rows(self, t, y, game):
     return dw, jnp.stack(rows)
 
 
-def _soa_flow_and_jacobian(game, h, steps):
+def _soa_flow_and_jacobian(game, h, steps, sparsity):
     """The paper game's active field and its variational equation on rows of lanes: `z`
-    `(C, 8)` -> `(ends (C, 8), jacobians (C, 8, 8))`, RK4 with `steps` steps over `h`."""
+    `(C, 8)` -> `(ends (C, 8), jacobians (C, 8, 8))`, RK4 with `steps` steps over `h`;
+    `sparsity`: the field's Jacobian pattern (`nash_jax.jacobian_sparsity`)."""
     g = game
 
     def zone(d, theta):
@@ -139,7 +140,6 @@ def _soa_flow_and_jacobian(game, h, steps):
         p2 = jax.grad(lambda a: jnp.sum(penalties(d1, a)[1]))(d2)
         return (v1, u1, v2, u2, p1, -l1d, p2, -l2d)
 
-    sparsity = ((1,), (5,), (3,), (7,), (0, 2), (4,), (0, 2), (6,))
     colour, seeds, _, _ = _integrate._compressed_layout(sparsity)
 
     def variational(w, J):
@@ -247,11 +247,14 @@ def pieces(args) -> dict:
         return result
 
     sh = shooting_of(game)
+    def segment_jacobians():  # traced afresh per call: after the sparse-rows patch too
+        return _chunked(
+            lambda y, x: jax.vmap(lambda z: sh._flow_and_jacobian(z, h))(sh.node_states(y, x)),
+            args.chunk,
+        )
+
     correction = _chunked(lambda y, x, t: sh.newton_correction(y, (x, t)), args.chunk)
-    jacobians = _chunked(
-        lambda y, x: jax.vmap(lambda z: sh._flow_and_jacobian(z, h))(sh.node_states(y, x)),
-        args.chunk,
-    )
+    jacobians = segment_jacobians()
     residual = _chunked(lambda y, x, t: sh.residual(y, (x, t)), args.chunk)
     figures("correction", correction, y, x0, t0)
     reference = figures("segment flows and jacobians", jacobians, y, x0)
@@ -270,7 +273,7 @@ def pieces(args) -> dict:
     zs = jax.vmap(sh.node_states)(y, x0).reshape(-1, len(PAPER_ACTIVE))
     soa = jax.jit(lambda z: jax.tree.map(
         lambda a: a.reshape((-1,) + a.shape[2:]),
-        jax.lax.map(_soa_flow_and_jacobian(game, h, steps), z.reshape((-1, args.chunk * segments, z.shape[-1]))),
+        jax.lax.map(_soa_flow_and_jacobian(game, h, steps, sparsity), z.reshape((-1, args.chunk * segments, z.shape[-1]))),
     ))  # fmt: skip
     flat = jax.tree.map(lambda a: a.reshape((-1,) + a.shape[2:]), reference)
     out["soa_difference"] = _relative(flat, soa(zs))
@@ -285,10 +288,7 @@ def pieces(args) -> dict:
     padded_call = _integrate._VariationalField.__call__
     _integrate._VariationalField.__call__ = _variational_rows
     try:
-        rows_jacobians = _chunked(
-            lambda y, x: jax.vmap(lambda z: sh._flow_and_jacobian(z, h))(sh.node_states(y, x)),
-            args.chunk,
-        )
+        rows_jacobians = segment_jacobians()
         out["sparse_rows_difference"] = _relative(reference, rows_jacobians(y, x0))
     finally:
         _integrate._VariationalField.__call__ = padded_call
