@@ -92,6 +92,9 @@ def _scipy_stats(game, eq, x0, extra, processes, seed):
         "lower_than_scipy": int(np.sum(both & (ours < theirs - AS_GOOD * np.abs(theirs)))),
         "misses": [int(k) for k in np.flatnonzero(both & ~good)],
         "scipy_same_guesses_states_per_s": float(len(x0) / same_guess_seconds.sum()),
+        # per state, for comparisons with later runs of `solve` (None: not converged)
+        "scipy_totals": [float(t) if c else None for t, c in zip(theirs, ref.converged)],
+        "solve_totals": [float(t) if np.isfinite(t) else None for t in ours],
     }
 
 

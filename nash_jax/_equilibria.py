@@ -49,10 +49,11 @@ class Equilibria(eqx.Module):
       converged).
     - `distinct (N,)`: how many distinct equilibria (`V_1 + ... + V_P` apart by more than
       `nash_jax._solver._solve.DISTINCT_RTOL`) the converged starts found.
-    - `confident (N,)`: converged, and the winning equilibrium was reached from at least
-      two starts. `False` where a single start found it: another start might have found
-      a lower one, so such a state deserves a second look (more guesses, or a batch with
-      more neighbouring states).
+    - `confident (N,)`: converged, and at least two of its starts converged (not counting
+      the improvement starts, `SolverOptions.improvement_neighbours`, which are seeded
+      by the neighbours' winners). `False` where a single start found an equilibrium:
+      another start might have found a lower one, so such a state deserves a second look
+      (more guesses, or a batch with more neighbouring states).
     - `discretisation_error (N,)`: an estimate of the relative error of `values` due to
       the fixed RK4 grid (`steps_per_segment`): the largest change of any `V_i`, relative
       to `max(|V_i|, 1)`, when the returned solution's segments are integrated again with

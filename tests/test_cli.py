@@ -15,8 +15,11 @@ from nash_jax.cli import main
 N = 4
 G = 7  # the intersection game's default guesses
 OPTIONS = nash_jax.SolverOptions()
-# starts: the guesses, their branch completions, the neighbours' warm starts
-S = G * (1 + OPTIONS.branch_neighbours) + OPTIONS.neighbours * OPTIONS.neighbour_passes
+# starts: the guesses, their branch completions, the neighbours' warm starts, the
+# improvement starts
+S = G * (1 + OPTIONS.branch_neighbours) + OPTIONS.neighbour_passes * (
+    OPTIONS.neighbours + OPTIONS.improvement_neighbours
+)
 P, n = 2, 4
 
 
@@ -110,6 +113,8 @@ def test_plot_excludes_unconverged(solved, tmp_path, capsys):
         ["plot", "x.npz", "--color-by", "rainbow"],
         ["data", "--out", "d", "--cold-fraction", "1"],
         ["data", "--out", "d", "--cold-fraction", "half"],
+        ["solve", "--n", "2", "--out", "x.npz", "--improvement-neighbours", "-1"],
+        ["data", "--out", "d", "--improvement-neighbours", "two"],
     ],
 )
 def test_bad_arguments_exit_2(argv, tmp_path, monkeypatch, capsys):

@@ -41,8 +41,11 @@ BATCH = 4  # lanes per Newton round; N = 7 states is not a multiple of it either
 T = 3.0
 K = OPTIONS.num_segments * OPTIONS.steps_per_segment + 1  # every RK4 step on [t0, T]
 G = 7  # the game's default guesses (SPEC's seven, over all tiers)
-# starts: the guesses, their branch completions, the neighbours' warm starts
-S = G * (1 + OPTIONS.branch_neighbours) + OPTIONS.neighbours * OPTIONS.neighbour_passes
+# starts: the guesses, their branch completions, the neighbours' warm starts, the
+# improvement starts
+S = G * (1 + OPTIONS.branch_neighbours) + OPTIONS.neighbour_passes * (
+    OPTIONS.neighbours + OPTIONS.improvement_neighbours
+)
 
 # (d1, v1, d2, v2) in SPEC's X0 = [15, 20] x [18, 25] per player.
 STATES = np.array(
@@ -668,8 +671,11 @@ def test_no_converged_guess_gives_nan_not_a_value(one_iteration) -> None:
     exactly 1 iteration, and the kept trajectory (guess of the smallest residual) starts at
     x0 and has a residual above tol. Custom guesses set G = 3."""
     eq = one_iteration["default"]
-    # the warm-start columns (branch completions of each of the 3 guesses, neighbours): none run
-    warm = 3 * ONE_ITERATION.branch_neighbours + ONE_ITERATION.neighbours * ONE_ITERATION.neighbour_passes
+    # the warm-start columns (branch completions of each of the 3 guesses, neighbours,
+    # improvements): none run
+    warm = 3 * ONE_ITERATION.branch_neighbours + ONE_ITERATION.neighbour_passes * (
+        ONE_ITERATION.neighbours + ONE_ITERATION.improvement_neighbours
+    )
     assert eq.values.shape == (1, 2) and eq.guess_values.shape == (1, 3 + warm, 2)
     assert not eq.converged[0]
     assert np.all(np.isnan(eq.values))
@@ -843,3 +849,30 @@ def test_new_parameters_and_states_reuse_the_compiled_programs() -> None:
     eq = nash_jax.solve(nash_jax.intersection(b=2e4, theta=[1.0, 5.0], vbar=20.0), x0 + 0.5)
     assert [eqx.debug.get_num_traces(p) for p in pieces] == before
     assert eq.converged.all()
+    # nor do search options that only the host reads (budgets, tiers, neighbours)
+    host = nash_jax.SolverOptions(max_iterations=60, neighbours=2, branch_neighbours=0,
+                                  min_converged=2, discretisation_rtol=None)  # fmt: skip
+    eq = nash_jax.solve(nash_jax.intersection(), x0 - 0.5, options=host)
+    assert [eqx.debug.get_num_traces(p) for p in pieces] == before
+    assert eq.converged.all()
+
+
+def test_program_options_keep_exactly_what_the_programs_read() -> None:
+    """`SolverOptions.program_options` resets every host-only field (`HOST_ONLY`) to its
+    default and keeps every other one: options differing only in host fields map to one
+    key, a numerical field (tolerance, grid, step control) to another."""
+    from nash_jax._solver._solve import HOST_ONLY
+
+    default = nash_jax.SolverOptions()
+    changed = {"max_iterations": 7, "stall_iterations": 5, "stall_factor": 3.0, "min_converged": 2,
+               "neighbours": 1, "neighbour_passes": 1, "improvement_neighbours": 3,
+               "continuation": False, "branch_neighbours": 0, "discretisation_rtol": None,
+               "max_refinements": 1, "warm_start_iterations": None, "cold_fraction": 0.5}  # fmt: skip
+    assert set(changed) == set(HOST_ONLY)
+    host = nash_jax.SolverOptions(**changed)
+    assert host.program_options() == default.program_options() == default
+    for field, value in (("tol", 1e-8), ("num_segments", 20), ("steps_per_segment", 12),
+                         ("search_steps_per_segment", None), ("refine_iterations", 2),
+                         ("round_iterations", 4), ("max_step", 10.0), ("backtracking", (1.0,))):  # fmt: skip
+        other = nash_jax.SolverOptions(**{field: value})
+        assert other.program_options() == other != default, field

@@ -33,7 +33,8 @@ differences by which the benchmarks rank one equilibrium as better than another.
 
 
 class SolverOptions(eqx.Module):
-    """Numerical settings of `solve` (all static: changing one recompiles).
+    """Numerical settings of `solve` (all static; the compiled programs are keyed on the
+    numerical ones, `program_options()`: changing one of those recompiles).
 
     - `num_segments`: shooting segments `M` on `[t0, T]`.
     - `steps_per_segment`: fixed RK4 steps per segment: the discretisation every returned
@@ -72,6 +73,17 @@ class SolverOptions(eqx.Module):
       solved or improved). Equilibria move continuously with `x0` along a branch, so a
       solved neighbour is a close start. `0` turns it off; a batch of one state has no
       neighbours. Each pass adds `neighbours` columns to the `guess_*` outputs.
+    - `improvement_neighbours`: the improvement pass, after those: every solved state is
+      started from the winning equilibria of its `improvement_neighbours` nearest states
+      of the batch (same `t0`), for up to `neighbour_passes` passes (a pass after the
+      first only from states the last one improved), and keeps the lowest. Where a guess
+      reaches a state's lowest branch for some states of a region but not for others,
+      this carries it across the region; it pays on games with many equilibria per
+      state (the three-player intersection) in batches dense enough for neighbours to be
+      close, and costs every state those starts' iterations (docs/SOLVER.md,
+      "Improvement from the neighbours": measured on the catalogue). `0` (the default)
+      turns it off. Each pass adds `improvement_neighbours` columns to the `guess_*`
+      outputs; they do not count towards `Equilibria.confident`.
     - `continuation`: run the guesses on the easiest of `game.continuation()` and carry
       every converged start through the others to the game (e.g. the intersection game's
       penalty sharpness, from `gamma = 5` up); `False` solves the game directly.
@@ -124,6 +136,7 @@ class SolverOptions(eqx.Module):
     min_converged: int = eqx.field(static=True, default=1)
     neighbours: int = eqx.field(static=True, default=4)
     neighbour_passes: int = eqx.field(static=True, default=2)
+    improvement_neighbours: int = eqx.field(static=True, default=0)
     continuation: bool = eqx.field(static=True, default=True)
     branch_neighbours: int = eqx.field(static=True, default=1)
     discretisation_rtol: float | None = eqx.field(static=True, default=DISCRETISATION_RTOL)
@@ -181,8 +194,8 @@ class SolverOptions(eqx.Module):
             raise ValueError(
                 f"SolverOptions: `cold_fraction` must be None or in (0, 1), got {self.cold_fraction!r}"
             )
-        for name in ("min_converged", "neighbours", "neighbour_passes", "branch_neighbours",
-                     "max_refinements"):  # fmt: skip
+        for name in ("min_converged", "neighbours", "neighbour_passes", "improvement_neighbours",
+                     "branch_neighbours", "max_refinements"):  # fmt: skip
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 0:
                 raise ValueError(f"SolverOptions: `{name}` must be an integer >= 0, got {value!r}")
@@ -203,12 +216,29 @@ class SolverOptions(eqx.Module):
         steps = self.search_steps if search else self.steps_per_segment
         return MultipleShooting(game, self.num_segments, steps, active, jacobian, sparsity)
 
+    def program_options(self) -> "SolverOptions":
+        """These options with every field that only the host-side search reads (`HOST_ONLY`:
+        iteration budgets, stall rule, tiers, warm starts, neighbours, refinement
+        schedule) at its default: what the compiled programs are keyed on, so that
+        searches that differ only in how they schedule their starts share programs
+        instead of compiling their own."""
+        defaults = {f.name: f.default for f in dataclasses.fields(self) if f.name in HOST_ONLY}
+        return dataclasses.replace(self, **defaults)
+
     def newton(self) -> ShootingNewton:
         # The residual test is `atol`; ShootingNewton does not use `rtol`.
         return ShootingNewton(
             rtol=0.0, atol=self.tol, max_step=self.max_step, backtracking=self.backtracking
         )
 
+
+HOST_ONLY = (
+    "max_iterations", "stall_iterations", "stall_factor", "min_converged", "neighbours",
+    "neighbour_passes", "improvement_neighbours", "continuation", "branch_neighbours",
+    "discretisation_rtol", "max_refinements", "warm_start_iterations", "cold_fraction",
+)
+"""The `SolverOptions` fields no compiled program reads (`SolverOptions.program_options`):
+the budget of a lane reaches the Newton rounds as an array."""
 
 MIN_SLOTS = 16
 """Smallest lane batch `solve` compiles for."""
@@ -448,7 +478,8 @@ def _run_newton(game, options, active, mesh, x0, t0, y, slots, progress, states,
         lanes[slot] = ids
         live = np.bincount(k % devices, minlength=devices).astype(np.int32)
         y_new, converged, stopped, steps, residual = _newton_round(
-            game, options, active, mesh, _place(mesh, x0[lanes]), _place(mesh, t0[lanes]),
+            game, options.program_options(), active, mesh,
+            _place(mesh, x0[lanes]), _place(mesh, t0[lanes]),
             jax.tree.map(lambda a: _place(mesh, a[lanes]), y),
             _place(mesh, options.max_iterations - iterations[lanes]), _place(mesh, live),
             sparsity,
@@ -578,8 +609,9 @@ def solve(
     one carried through the continuation to `game` before the next tier is decided on;
     then, for every guess that failed for a state, the roots the same guess reached from
     its nearest states (branch completion); then, for states still unsolved, the
-    equilibria of their nearest states; last, a finer grid for the states the returned
-    one does not resolve. The continuation's and the neighbours' warm starts run Newton on
+    equilibria of their nearest states; then, if `options.improvement_neighbours`, for
+    every solved state the winners of its nearest states; last, a finer grid for the
+    states the returned one does not resolve. The continuation's and the neighbours' warm starts run Newton on
     the returned grid directly; given warm starts: see `warm_start`. Enables float64
     (`jax_enable_x64`).
 
@@ -593,8 +625,8 @@ def solve(
       `options.min_converged` converged starts. Default `game.guess_controls()`. The
       `guess_*` outputs index the tiers' rows in order, then `warm_start`'s columns (one
       per set of trajectories given), then `options.branch_neighbours` branch
-      completions per guess (guess by guess), then the neighbours' warm starts; starts
-      never run have
+      completions per guess (guess by guess), then the neighbours' warm starts, then the
+      improvement starts (`options.improvement_neighbours`); starts never run have
       `guess_iterations == 0` and `GuessStatus.NOT_RUN`.
     - `warm_start`: optional trajectories to start from, one per state: anything with
       `ts (N, K)`, `states (N, K, n)` and `costates (N, K, P, n)` (an `Equilibria`, a
@@ -664,8 +696,10 @@ def solve(
     b = options.branch_neighbours
     BC = G + W  # the first branch-completion column; columns G.. are the warm starts
     NB = BC + G * b  # the first neighbour column
-    # starts per state: guesses, warm starts, branch completions, neighbours
-    S = NB + k * options.neighbour_passes
+    ki = options.improvement_neighbours
+    IM = NB + k * options.neighbour_passes  # the first improvement column
+    # starts per state: guesses, warm starts, branch completions, neighbours, improvements
+    S = IM + ki * options.neighbour_passes
     # slots: enough for the first tier; later (smaller) stages queue through them
     slots = _bucket(N * tiers[0].shape[0], batch_size)
     mesh = device_mesh()
@@ -688,7 +722,9 @@ def solve(
         # the evaluation takes no backtracking: one program for the starts with and without
         same = dataclasses.replace(opts, backtracking=options.backtracking)
         y, v, r = _map_batches(
-            lambda a, b, c, v: _evaluate(level, same, active, mesh, a, b, c, v, sparsity),
+            lambda a, b, c, v: _evaluate(
+                level, same.program_options(), active, mesh, a, b, c, v, sparsity
+            ),
             slots, mesh, *args, y, valid=True,
         )  # fmt: skip
         # converged: the residual at the final unknowns is below tol (whether or not
@@ -744,7 +780,9 @@ def solve(
         lanes = (todo[:, None] * S + cols[None, :]).reshape(-1)
         rows, c = np.divmod(lanes, S)
         y0 = _map_batches(
-            lambda a, b, c: _initial_unknowns(levels[0], options, active, mesh, a, b, c),
+            lambda a, b, c: _initial_unknowns(
+                levels[0], options.program_options(), active, mesh, a, b, c
+            ),
             slots, mesh, x0[rows], t0[rows], guesses[c],
         )  # fmt: skip
         run(levels[0], lanes, y0)
@@ -790,6 +828,31 @@ def solve(
             _, after = starts.best()
             with np.errstate(invalid="ignore"):  # inf - inf where still unsolved
                 changed = after < total - 1e-9 * np.abs(total)
+    # 5. improvement: every solved state started from the equilibria of its nearest
+    # states, while that lowers any state's sum (a lower branch found next door is
+    # carried across the batch)
+    if ki and N > 1:
+        src = _nearest_states(x0, t0, ki)
+        changed = np.ones(N, bool)
+        for p in range(options.neighbour_passes):
+            best, total = starts.best()
+            use = np.isfinite(total)[:, None] & (src >= 0) & changed[src]
+            use &= np.isfinite(total)[np.maximum(src, 0)]
+            # not back from a state whose own winner came from this one
+            use &= starts.source[src, best[src]] != np.arange(N)[:, None]
+            i, j = np.nonzero(use)
+            if i.size == 0:
+                break
+            cols = IM + p * ki + j
+            starts.source[i, cols] = src[i, j]
+            # a neighbour's root is a start, not a root of this state's system: searched
+            # on the coarser grid with full Newton steps, like a given warm start (a line
+            # search from it cut the step and crawled: fewer lower equilibria found at
+            # more iterations, docs/SOLVER.md, "Improvement from the neighbours")
+            run(game, i * S + cols, _take(starts.y, src[i, j] * S + best[src[i, j]]), plain=True)
+            _, after = starts.best()
+            with np.errstate(invalid="ignore"):  # inf - inf where unsolved
+                changed = after < total - 1e-9 * np.abs(total)
     best, total = starts.best()
     converged = np.isfinite(total)
     best = np.where(converged, best, np.argmin(starts.residual, axis=1))
@@ -799,7 +862,7 @@ def solve(
         (every `opts.steps_per_segment // options.steps_per_segment`-th RK4 step)."""
         y_best = _take(starts.y, rows * S + best[rows])
         out = _map_batches(
-            lambda a, b, c: _dense(game, opts, active, mesh, a, b, c),
+            lambda a, b, c: _dense(game, opts.program_options(), active, mesh, a, b, c),
             _round_up(min(slots, _bucket(rows.size, batch_size)), mesh), mesh,
             x0[rows], t0[rows], y_best,
         )  # fmt: skip
@@ -808,7 +871,7 @@ def solve(
 
     outputs = list(dense(options, np.arange(N)))
     steps = np.full(N, options.steps_per_segment)
-    # 5. a finer grid where the returned one does not resolve the game: every converged
+    # 6. a finer grid where the returned one does not resolve the game: every converged
     # start of such a state warm-started there; a state none of whose starts converges
     # on the finer grid keeps the coarser one (its `discretisation_error` says so)
     for r in range(1, options.max_refinements + 1) if options.discretisation_rtol else ():
@@ -836,7 +899,7 @@ def solve(
     ts, states, costates, controls, dense_values, res, discretisation = outputs
     # the full system must hold too (this also guards the active-component detection)
     converged = converged & (res < options.tol)
-    distinct, confident = search_diagnostics(starts.ok, starts.values, converged)
+    distinct, confident = search_diagnostics(starts.ok, starts.values, converged, searched=IM)
     # values of the returned (full-system) solution
     best_values = np.where(converged[:, None], dense_values, np.nan)
     eq = Equilibria(
@@ -911,10 +974,13 @@ class _Starts:
 
 
 
-def search_diagnostics(guess_converged, guess_values, converged):
+def search_diagnostics(guess_converged, guess_values, converged, searched=None):
     """`Equilibria.distinct` and `Equilibria.confident` from the per-start arrays: per
     converged state, the number of distinct sums `V_1 + ... + V_P` (`DISTINCT_RTOL`) among
-    its converged starts (0 where unconverged), and whether at least two starts converged.
+    its converged starts (0 where unconverged), and whether at least two starts converged,
+    counting only the first `searched` columns where given (the improvement starts, seeded
+    from the neighbours' winners, land on the state's winner more often than not: they
+    are no second search of the state).
     """
     ok = np.asarray(guess_converged, dtype=bool)
     converged = np.asarray(converged, dtype=bool)
@@ -924,7 +990,7 @@ def search_diagnostics(guess_converged, guess_values, converged):
     with np.errstate(invalid="ignore"):  # inf - inf past the converged ones
         gaps = (np.diff(totals, axis=1) > DISTINCT_RTOL * scale) & finite[:, 1:]
     distinct = np.where(finite[:, 0] & converged, 1 + gaps.sum(axis=1), 0)
-    return distinct, converged & (ok.sum(axis=1) >= 2)
+    return distinct, converged & (ok[:, :searched].sum(axis=1) >= 2)
 
 
 def interpolate_rows(ts: np.ndarray, z: np.ndarray, t: np.ndarray) -> np.ndarray:

@@ -96,7 +96,7 @@ def solve_in_stages(solve, game, x0, t0, guesses, G: int, warm_start, options, *
     two = solve(game, x0[rest], t0[rest], guesses=guesses, options=plain,
                 warm_start=[*(_rows(w, rest) for w in given), *near], **kwargs)  # fmt: skip
     # the columns of both: guesses (G), given warm starts (W), then (the second's only)
-    # the nearest states', then branch completion and neighbours
+    # the nearest states', then branch completion, neighbours and improvement starts
     a = _with_columns(one, G + W, len(near))
     b = {f.name: np.asarray(getattr(two, f.name)) for f in dataclasses.fields(two)}
     # sources as indices of the whole batch; the nearest states' warm starts name the

@@ -155,6 +155,10 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--batch-size", type=_positive_int, default=512,
                    help="`batch_size` of nash_jax.solve: the size of one compiled batch "
                    "(default 512)")  # fmt: skip
+    s.add_argument("--improvement-neighbours", type=_nonnegative_int, default=0, metavar="K",
+                   help="after the search, start every solved state from the equilibria of its "
+                   "K nearest states and keep the lowest (SolverOptions.improvement_neighbours; "
+                   "default 0: off; docs/SOLVER.md)")  # fmt: skip
     s.add_argument("--plot", action="store_true",
                    help="also draw the trajectories to the --out path with .png")  # fmt: skip
     s.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -218,6 +222,10 @@ def _parser() -> argparse.ArgumentParser:
                    help="solve each shard in two stages: this fraction of its states with the "
                    "cold search, the others warm-started from the nearest of them "
                    "(SolverOptions.cold_fraction; default: all cold; docs/SOLVER.md)")  # fmt: skip
+    d.add_argument("--improvement-neighbours", type=_nonnegative_int, default=0, metavar="K",
+                   help="after the search, start every solved state from the equilibria of its "
+                   "K nearest states and keep the lowest (SolverOptions.improvement_neighbours; "
+                   "default 0: off; docs/SOLVER.md)")  # fmt: skip
     d.add_argument("--no-progress", action="store_true", help="no progress bar")
     for module in _EXTENSIONS:
         importlib.import_module(module).register(sub)
@@ -285,7 +293,7 @@ def _solve(args: argparse.Namespace) -> int:
     writable_file(args.out, "--out")
     if args.plot:
         writable_file(args.out.with_suffix(".png"), "--out")
-    options = nash_jax.SolverOptions()
+    options = nash_jax.SolverOptions(improvement_neighbours=args.improvement_neighbours)
     tiers = game.guess_controls()
     guesses = np.concatenate([np.asarray(t) for t in tiers])
     x0 = nash_jax.latin_hypercube(game, args.n, seed=args.seed)
@@ -528,7 +536,9 @@ def _data(args: argparse.Namespace) -> int:
         manifest = nash_jax.generate_dataset(
             args.out, catalogue_game(args.game), splits, batch_size=args.batch_size,
             shard_size=args.shard_size, progress=progress,
-            options=nash_jax.SolverOptions(cold_fraction=args.cold_fraction),
+            options=nash_jax.SolverOptions(
+                cold_fraction=args.cold_fraction, improvement_neighbours=args.improvement_neighbours
+            ),
         )  # fmt: skip
     except ValueError as e:
         raise _UsageError(str(e)) from None

@@ -100,18 +100,21 @@ class IntersectionGame(AbstractCollisionGame):
             first = jnp.asarray([(5, -5), (-5, 5)], dtype=dtype)
             rest = jnp.asarray([(0, 0), (10, -5), (-5, 10), (5, 5), (-5, -5)], dtype=dtype)
             return first, rest
-        # Everyone cruises, or one player brakes while the others speed up; then one
-        # player goes first while the others brake, for each player. (On the three-player
-        # states of tests/test_3_players.py the second family converged on none of
-        # them, the first on all.) On Latin-hypercube states of the box these tiers miss
-        # lower equilibria on many states (docs/BENCHMARKS.md, "The catalogue"): open.
+        # One tier: everyone cruises, one player brakes while the others speed up, one
+        # player speeds up while the others brake, for each player. With three or more
+        # players the soft pairwise penalty lets two of them share the box, so a state
+        # has many more equilibria than with two, and the tier-by-tier split of the
+        # two-player game (the second family only where none of the first converged)
+        # missed the lowest one on many states of the box where one tier finds most of
+        # them (docs/BENCHMARKS.md, "The catalogue"); `solve`'s improvement pass carries
+        # the lower branches found next door to the others.
         P = self.n_players
-        first = jnp.stack(
-            [jnp.zeros(P)] + [jnp.full(P, 5.0).at[i].set(-5.0) for i in range(P)]
+        rows = jnp.stack(
+            [jnp.zeros(P)]
+            + [jnp.full(P, 5.0).at[i].set(-5.0) for i in range(P)]
+            + [jnp.full(P, -5.0).at[i].set(5.0) for i in range(P)]
         )
-        rest = jnp.stack([jnp.full(P, -5.0).at[i].set(5.0) for i in range(P)])
-        clip = lambda u: jnp.clip(u, self.control_lower, self.control_upper).astype(dtype)  # noqa: E731
-        return clip(first), clip(rest)
+        return (jnp.clip(rows, self.control_lower, self.control_upper).astype(dtype),)
 
     def continuation(self):
         """The same game at the penalty sharpnesses `gamma = 5, 10, 20, ...` below its own
