@@ -125,6 +125,12 @@ def _nonnegative_float(text: str) -> float:
     return _number(text, minimum=0.0)
 
 
+_IMPROVEMENT_HELP = (
+    "after the search, start every solved state from the equilibria of its K nearest states "
+    "and keep the lowest (SolverOptions.improvement_neighbours; default 0: off; docs/SOLVER.md)"
+)
+
+
 def _parser() -> argparse.ArgumentParser:
     from .. import __version__
 
@@ -156,9 +162,7 @@ def _parser() -> argparse.ArgumentParser:
                    help="`batch_size` of nash_jax.solve: the size of one compiled batch "
                    "(default 512)")  # fmt: skip
     s.add_argument("--improvement-neighbours", type=_nonnegative_int, default=0, metavar="K",
-                   help="after the search, start every solved state from the equilibria of its "
-                   "K nearest states and keep the lowest (SolverOptions.improvement_neighbours; "
-                   "default 0: off; docs/SOLVER.md)")  # fmt: skip
+                   help=_IMPROVEMENT_HELP)
     s.add_argument("--plot", action="store_true",
                    help="also draw the trajectories to the --out path with .png")  # fmt: skip
     s.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -223,9 +227,7 @@ def _parser() -> argparse.ArgumentParser:
                    "cold search, the others warm-started from the nearest of them "
                    "(SolverOptions.cold_fraction; default: all cold; docs/SOLVER.md)")  # fmt: skip
     d.add_argument("--improvement-neighbours", type=_nonnegative_int, default=0, metavar="K",
-                   help="after the search, start every solved state from the equilibria of its "
-                   "K nearest states and keep the lowest (SolverOptions.improvement_neighbours; "
-                   "default 0: off; docs/SOLVER.md)")  # fmt: skip
+                   help=_IMPROVEMENT_HELP)
     d.add_argument("--no-progress", action="store_true", help="no progress bar")
     for module in _EXTENSIONS:
         importlib.import_module(module).register(sub)

@@ -106,8 +106,9 @@ class IntersectionGame(AbstractCollisionGame):
         # has many more equilibria than with two, and the tier-by-tier split of the
         # two-player game (the second family only where none of the first converged)
         # missed the lowest one on many states of the box where one tier finds most of
-        # them (docs/BENCHMARKS.md, "The catalogue"); `solve`'s improvement pass carries
-        # the lower branches found next door to the others.
+        # them (docs/BENCHMARKS.md, "The catalogue"); `solve`'s improvement pass
+        # (`SolverOptions.improvement_neighbours`, off by default) carries the lower
+        # branches found next door to the others.
         P = self.n_players
         rows = jnp.stack(
             [jnp.zeros(P)]
