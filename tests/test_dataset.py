@@ -637,3 +637,18 @@ def test_damaged_manifests_load_intact_or_raise_value_error(built, free, data) -
         for name in reference.splits:
             for key, a in reference[name].items():
                 np.testing.assert_array_equal(loaded[name][key], a, err_msg=f"{name}.{key}")
+
+
+def test_a_manifest_missing_a_split_of_its_configuration_is_refused(built, free, tmp_path) -> None:
+    """A manifest whose split records lack one of the configuration's splits (found by the
+    damaged-manifest property above: it loaded without that split) is refused, naming
+    both lists."""
+    path_a, manifest_a, _ = built
+    manifest = json.loads(json.dumps(manifest_a))
+    dropped = sorted(manifest["splits"])[0]
+    del manifest["splits"][dropped]
+    root = tmp_path / "ds"
+    shutil.copytree(path_a, root)
+    (root / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(ValueError, match="records the splits"):
+        data_module.load_dataset(root, free)

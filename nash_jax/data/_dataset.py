@@ -863,6 +863,16 @@ def load_dataset(
             raise ValueError(
                 f"load_dataset: {root} was generated for another game ({'; '.join(diff)})"
             )
+    specs = config.get("splits")
+    if isinstance(specs, list) and all(isinstance(s, dict) for s in specs):
+        # the manifest holds a record of every split of its configuration from the
+        # start (`generate_dataset`): one missing or extra is a damaged manifest
+        named = sorted(str(s.get("name")) for s in specs)
+        if named != sorted(manifest["splits"]):
+            raise ValueError(
+                f"load_dataset: the manifest of {root} records the splits "
+                f"{sorted(manifest['splits'])}, its configuration {named}"
+            )
     splits: dict[str, dict[str, np.ndarray]] = {}
     try:
         for name, record in manifest.get("splits", {}).items():
