@@ -25,12 +25,7 @@ import nash_jax  # first: it sets up the CPU backend before JAX starts it
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _results  # noqa: E402  (benchmarks/_results.py)
-
-AS_GOOD = 1e-3
-
-
-def _totals(eq) -> np.ndarray:
-    return np.where(np.asarray(eq.converged), np.asarray(eq.values).sum(axis=1), np.inf)
+from _variants import AS_GOOD_RTOL, excess, totals  # noqa: E402  (benchmarks/_variants.py)
 
 
 def _exhaustive_guesses(game) -> np.ndarray:
@@ -46,7 +41,7 @@ def run_case(name, game, n, seed, ks, exhaustive) -> dict:
     runs, searches = {}, {}
     if exhaustive:
         start = time.perf_counter()
-        searches["exhaustive"] = _totals(nash_jax.solve(game, x0, guesses=[_exhaustive_guesses(game)]))
+        searches["exhaustive"] = totals(nash_jax.solve(game, x0, guesses=[_exhaustive_guesses(game)]))
         print(f"{name}: exhaustive search {time.perf_counter() - start:.1f} s", flush=True)
     for k in ks:
         options = nash_jax.SolverOptions(improvement_neighbours=k)
@@ -56,7 +51,7 @@ def run_case(name, game, n, seed, ks, exhaustive) -> dict:
         start = time.perf_counter()
         eq = nash_jax.solve(game, x0, options=options)
         second = time.perf_counter() - start
-        searches[f"k={k}"] = _totals(eq)
+        searches[f"k={k}"] = totals(eq)
         runs[k] = {
             "first_call_s": first, "second_call_s": second,
             "lane_iterations_per_state": float(np.asarray(eq.guess_iterations).sum(axis=1).mean()),
@@ -67,10 +62,10 @@ def run_case(name, game, n, seed, ks, exhaustive) -> dict:
     base = searches[f"k={ks[0]}"]
     for k in ks:
         t = searches[f"k={k}"]
-        excess = (t - best) / np.maximum(np.abs(best), 1.0)
-        runs[k]["as_good_percent"] = 100.0 * float(np.mean(excess <= AS_GOOD))
-        runs[k]["worst_excess_percent"] = 100.0 * float(np.max(excess))
-        runs[k]["improved_over_first_k"] = int(np.sum(t < base - AS_GOOD * np.maximum(np.abs(base), 1.0)))
+        over = excess(t, best)
+        runs[k]["as_good_percent"] = 100.0 * float(np.mean(over <= AS_GOOD_RTOL))
+        runs[k]["worst_excess_percent"] = 100.0 * float(np.max(over))
+        runs[k]["improved_over_first_k"] = int(np.sum(excess(t, base) < -AS_GOOD_RTOL))
         r = runs[k]
         print(
             f"{name:28s} k={k}: as good {r['as_good_percent']:5.1f} % (worst +{r['worst_excess_percent']:.2f} %), "

@@ -807,52 +807,40 @@ def solve(
             # neighbour's root is a start, not a root of this state's system (measured:
             # the same results as on the returned grid, at 6/10 of an iteration's cost)
             run(game, i * S + cols, _take(starts.y, src[i, j] * S + c))
-    # 4. warm starts from the equilibria of the nearest states, for the states that still
-    # have fewer than `min_converged` converged starts, while that solves or improves any
-    if k and N > 1 and np.any(starts.ok.sum(axis=1) < options.min_converged):
-        src = _nearest_states(x0, t0, k)
+    def from_neighbours(count, first, eligible, **how):
+        """Passes of starts from the winners of each `eligible()` state's `count` nearest
+        states (columns `first + pass * count + j`), a pass after the first only from
+        states the last one solved or improved; `how`: `run`'s mode."""
+        src = _nearest_states(x0, t0, count)
         changed = np.ones(N, bool)
         for p in range(options.neighbour_passes):
             best, total = starts.best()
-            need = starts.ok.sum(axis=1) < options.min_converged
-            use = need[:, None] & (src >= 0) & np.isfinite(total)[src] & changed[src]
+            use = eligible()[:, None] & (src >= 0) & np.isfinite(total)[src] & changed[src]
             # not back from a state whose own winner came from this one
             use &= starts.source[src, best[src]] != np.arange(N)[:, None]
             i, j = np.nonzero(use)
             if i.size == 0:
                 break
-            cols = NB + p * k + j
-            lanes = i * S + cols
+            cols = first + p * count + j
             starts.source[i, cols] = src[i, j]
-            run(game, lanes, _take(starts.y, src[i, j] * S + best[src[i, j]]), warm=True)
+            run(game, i * S + cols, _take(starts.y, src[i, j] * S + best[src[i, j]]), **how)
             _, after = starts.best()
             with np.errstate(invalid="ignore"):  # inf - inf where still unsolved
                 changed = after < total - 1e-9 * np.abs(total)
+
+    # 4. warm starts from the equilibria of the nearest states, for the states that still
+    # have fewer than `min_converged` converged starts, while that solves or improves any
+    short = lambda: starts.ok.sum(axis=1) < options.min_converged  # noqa: E731
+    if k and N > 1 and np.any(short()):
+        from_neighbours(k, NB, short, warm=True)
     # 5. improvement: every solved state started from the equilibria of its nearest
     # states, while that lowers any state's sum (a lower branch found next door is
-    # carried across the batch)
+    # carried across the batch). A neighbour's root is a start, not a root of this
+    # state's system: searched on the coarser grid with full Newton steps, like a given
+    # warm start (a line search from it cut the step and crawled: fewer lower equilibria
+    # found at more iterations, docs/SOLVER.md, "Improvement from the neighbours")
     if ki and N > 1:
-        src = _nearest_states(x0, t0, ki)
-        changed = np.ones(N, bool)
-        for p in range(options.neighbour_passes):
-            best, total = starts.best()
-            use = np.isfinite(total)[:, None] & (src >= 0) & changed[src]
-            use &= np.isfinite(total)[np.maximum(src, 0)]
-            # not back from a state whose own winner came from this one
-            use &= starts.source[src, best[src]] != np.arange(N)[:, None]
-            i, j = np.nonzero(use)
-            if i.size == 0:
-                break
-            cols = IM + p * ki + j
-            starts.source[i, cols] = src[i, j]
-            # a neighbour's root is a start, not a root of this state's system: searched
-            # on the coarser grid with full Newton steps, like a given warm start (a line
-            # search from it cut the step and crawled: fewer lower equilibria found at
-            # more iterations, docs/SOLVER.md, "Improvement from the neighbours")
-            run(game, i * S + cols, _take(starts.y, src[i, j] * S + best[src[i, j]]), plain=True)
-            _, after = starts.best()
-            with np.errstate(invalid="ignore"):  # inf - inf where unsolved
-                changed = after < total - 1e-9 * np.abs(total)
+        from_neighbours(ki, IM, lambda: np.isfinite(starts.best()[1]), plain=True)
     best, total = starts.best()
     converged = np.isfinite(total)
     best = np.where(converged, best, np.argmin(starts.residual, axis=1))
