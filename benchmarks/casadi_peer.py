@@ -30,8 +30,9 @@ plain Newton steps on 10 steps per segment, and a lane counts as converged when 
 residual there is below `tol` (a lane that converged on 6 steps but not after the
 refinement runs the globalised Newton again on 10 steps, as nash_jax does). Starts: the
 constant-control guesses (states by RK4 under the control, 4 steps per segment; co-states
-from the control law), the game's two tiers `[(5,-5), (-5,5)]` then the other five, the
-second only for states where no first-tier guess converged; the stall rule is off (as in
+from the control law), the game's two tiers (`game.guess_controls()`: the four "one
+player goes first" guesses, then the other three), the second only for states where no
+first-tier guess converged; the stall rule is off (as in
 `SolverOptions()`). Per state the converged start of the lowest `V1 + V2` is kept.
 
 Each lane's whole Newton iteration (the 30 segment flows and Jacobians, the condensing, the

@@ -5,7 +5,8 @@
 Solves `--n` Latin-hypercube states of X0 with all seven of the intersection game's guesses
 as ONE tier (every guess runs on every state), then prints per guess how often it converged
 and how often it found the lowest `V_1 + V_2` of all seven (within 0.1 %), the best subset of
-each size, and the Newton work (lane-iterations per state) of the two-guess first tier.
+each size, and the Newton work (lane-iterations per state) of the game's first tier (its
+first guesses) against all seven.
 Writes `benchmarks/results/guess_calibration.json`.
 """
 
@@ -29,6 +30,7 @@ def main() -> None:
     args = p.parse_args()
     game = nash_jax.intersection()
     seven = np.concatenate([np.asarray(t) for t in game.guess_controls()])
+    first = len(game.guess_controls()[0])  # the first tier: the first rows of `seven`
     x0 = nash_jax.latin_hypercube(game, args.n, seed=args.seed)
     eq = nash_jax.solve(game, x0, guesses=seven)
     totals = np.asarray(eq.guess_values).sum(-1)
@@ -44,8 +46,9 @@ def main() -> None:
         "per_guess_best_hits": hit.sum(0).tolist(),
         "best_subset_per_size": {},
         "lane_iterations_per_state_all_seven": float(its.sum() / args.n),
-        "lane_iterations_per_state_first_two": float(its[:, :2].sum() / args.n),
-        "states_best_found_by_first_two": int(hit[:, :2].any(1).sum()),
+        "first_tier": seven[:first].tolist(),
+        "lane_iterations_per_state_first_tier": float(its[:, :first].sum() / args.n),
+        "states_best_found_by_first_tier": int(hit[:, :first].any(1).sum()),
     }
     for k in range(1, len(seven) + 1):
         subset = max(itertools.combinations(range(len(seven)), k),

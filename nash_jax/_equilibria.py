@@ -45,8 +45,9 @@ class Equilibria(eqx.Module):
     - `residual (N,)`: max-abs shooting residual of the returned solution (continuity of
       states and co-states at the segment joins, terminal co-state condition; the initial
       state and the control law hold exactly by construction).
-    - `guess (N,)`: index of the winning start (of the lowest residual where none
-      converged).
+    - `guess (N,)`: index of the winning start: the first of the converged starts whose
+      `V_1 + ... + V_P` agrees with the lowest to `DISTINCT_RTOL` (the first start that
+      found the kept equilibrium); of the lowest residual where none converged.
     - `distinct (N,)`: how many distinct equilibria (`V_1 + ... + V_P` apart by more than
       `nash_jax._solver._solve.DISTINCT_RTOL`) the converged starts found.
     - `confident (N,)`: converged, and at least two of its starts converged (not counting

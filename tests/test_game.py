@@ -77,8 +77,8 @@ def _tiers(guesses):
 
 def test_default_guesses_and_state_box_equal_spec() -> None:
     """The guesses are SPEC's seven constant accelerations (each exactly once, over all
-    tiers; the game puts the two "one player goes first" guesses (5,-5), (-5,5) in the
-    first tier) and X0 = [15,20] x [18,25] per player."""
+    tiers; the game puts the four "one player goes first" guesses, gently (5,-5), (-5,5)
+    and hard (10,-5), (-5,10), in the first tier) and X0 = [15,20] x [18,25] per player."""
     from nash_jax._reference._intersection import DEFAULT_GUESSES_7
 
     g = nash_jax.intersection()
@@ -87,7 +87,9 @@ def test_default_guesses_and_state_box_equal_spec() -> None:
     flat = np.concatenate([np.asarray(t) for t in tiers])
     assert flat.shape == (7, 2)
     assert sorted(map(tuple, flat.tolist())) == sorted(DEFAULT_GUESSES_7)
-    assert sorted(map(tuple, np.asarray(tiers[0]).tolist())) == [(-5.0, 5.0), (5.0, -5.0)]
+    assert sorted(map(tuple, np.asarray(tiers[0]).tolist())) == [
+        (-5.0, 5.0), (-5.0, 10.0), (5.0, -5.0), (10.0, -5.0)
+    ]  # fmt: skip
     lo, hi = g.initial_state_box()
     np.testing.assert_array_equal(lo, [15.0, 18.0, 15.0, 18.0])
     np.testing.assert_array_equal(hi, [20.0, 25.0, 20.0, 25.0])

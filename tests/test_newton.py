@@ -33,7 +33,7 @@ def lanes():
     active = nash_jax.active_components(game)
     x0 = np.repeat(np.asarray(nash_jax.latin_hypercube(game, LANES // 2, seed=4)), 2, axis=0)
     t0 = np.zeros(LANES)
-    u = np.tile(np.asarray(game.guess_controls()[0]), (LANES // 2, 1))
+    u = np.tile(np.asarray(game.guess_controls()[0])[:2], (LANES // 2, 1))  # each order
     y = _solve._initial_unknowns(game, OPTIONS, active, None, x0, t0, u)
     y = jax.tree.map(np.array, y)
     y.nodes[3] = np.nan  # a non-finite iterate: optimistix stops it without a step

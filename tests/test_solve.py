@@ -233,7 +233,13 @@ def test_every_state_converges_with_the_best_sum_selected(eq) -> None:
     # recovers the passive co-states), the winning guess's to roundoff
     np.testing.assert_allclose(eq.values, eq.guess_values[n, eq.guess], rtol=1e-10)
     totals = np.where(eq.guess_converged, eq.guess_values.sum(-1), np.inf)
-    np.testing.assert_array_equal(eq.guess_values[n, eq.guess].sum(-1), totals.min(axis=1))
+    # the winner: the first start whose sum agrees with the lowest to DISTINCT_RTOL
+    from nash_jax._solver._solve import DISTINCT_RTOL
+
+    low = totals.min(axis=1, keepdims=True)
+    tie = totals <= low + DISTINCT_RTOL * np.maximum(np.abs(low), 1.0)
+    np.testing.assert_array_equal(eq.guess, np.argmax(tie, axis=1))
+    np.testing.assert_allclose(eq.guess_values[n, eq.guess].sum(-1), low[:, 0], rtol=DISTINCT_RTOL)
     assert np.all(np.isnan(eq.guess_values[~eq.guess_converged]))
     assert np.all(np.isfinite(eq.guess_values[eq.guess_converged]))
     assert np.all(eq.guess_residual[eq.guess_converged] < TOL)
@@ -824,10 +830,16 @@ def test_coarse_search_refined_finds_the_equilibria_of_the_fine_search(eq, fine_
     assert OPTIONS.search_steps < OPTIONS.steps_per_segment
     assert eq.converged.all() and fine_search.converged.all()
     assert np.all(eq.residual < TOL)
-    np.testing.assert_allclose(eq.values, fine_search.values, rtol=1e-9)
-    np.testing.assert_allclose(eq.states, fine_search.states, rtol=1e-8, atol=1e-8)
+    # state 6 is symmetric: its two mirrored equilibria have equal sums, the first start
+    # that reached either wins, and the two grids' basins differ; where the winners
+    # differ, the fine search's is the mirror image of the coarse one's
+    values, states = fine_search.values.copy(), fine_search.states.copy()
+    if not np.allclose(eq.values[6], values[6], rtol=1e-9):
+        values[6], states[6] = values[6, ::-1], states[6][:, [2, 3, 0, 1]]
+    np.testing.assert_allclose(eq.values, values, rtol=1e-9)
+    np.testing.assert_allclose(eq.states, states, rtol=1e-8, atol=1e-8)
     # a guess converged in both searches reached the same equilibrium here (the grids'
-    # basins can differ: 13 guesses converged on the coarse one, 11 on the fine one)
+    # basins can differ: a guess may converge on one grid and not on the other)
     both = eq.guess_converged & fine_search.guess_converged
     assert both.sum() >= 10
     np.testing.assert_allclose(eq.guess_values[both], fine_search.guess_values[both], rtol=1e-9)

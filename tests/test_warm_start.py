@@ -105,7 +105,14 @@ def test_a_neighbours_solution_is_a_start_that_reaches_its_kind_of_equilibrium(g
     assert np.all(eq.residual < nash_jax.SolverOptions().tol)
     totals = eq.values.sum(1)
     assert _found_by(totals, cold_shifted).all()
-    same = cold.guess == cold_shifted.guess
+    # same kind: the guess that won at the neighbour also reaches the cold search's
+    # choice at the shifted state (guesses of one kind, e.g. a gentle and a hard pass of
+    # the same order, often land in the same equilibrium, and either may be `guess`)
+    n = np.arange(len(X0))
+    won = np.where(cold_shifted.guess_converged[n, cold.guess],
+                   cold_shifted.guess_values[n, cold.guess].sum(-1), np.nan)  # fmt: skip
+    best = cold_shifted.values.sum(1)
+    same = np.abs(won - best) <= 1e-8 * np.abs(best)
     assert same.sum() >= 2
     np.testing.assert_allclose(eq.values[same], cold_shifted.values[same], rtol=1e-8)
 

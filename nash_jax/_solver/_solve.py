@@ -955,9 +955,17 @@ class _Starts:
 
     def best(self):
         """Each state's converged start of the lowest `sum_i V_i` (0 where none) and that
-        sum (`inf` where none)."""
+        sum (`inf` where none). Of starts whose sums agree with the lowest to
+        `DISTINCT_RTOL` (the same equilibrium, reached from several starts) the first
+        column wins, not whichever roundoff puts lowest: `Equilibria.guess` then names the
+        first start that found the equilibrium, so that guesses of one kind (the
+        intersection game's gentle and hard "player 1 goes first") do not split its
+        winners at random, which `nearest_warm_starts` reads as kinds of equilibrium."""
         totals = self.totals()
-        best = np.argmin(totals, axis=1)
+        low = totals.min(axis=1, keepdims=True)
+        with np.errstate(invalid="ignore"):  # inf - inf where none converged: all tie
+            tie = totals <= low + DISTINCT_RTOL * np.maximum(np.abs(low), 1.0)
+        best = np.argmax(tie, axis=1)  # the first tie
         return best, totals[np.arange(self.N), best]
 
 

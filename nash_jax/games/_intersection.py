@@ -91,14 +91,18 @@ class IntersectionGame(AbstractCollisionGame):
     def guess_controls(self):
         dtype = self.horizon.dtype
         if self.n_players == 2:
-            # SPEC.md's seven constant-acceleration guesses, in two tiers. "Player 1 goes
-            # first" and "player 2 goes first" found the lowest-cost equilibrium of all
-            # seven on nearly every Latin-hypercube state of X0 (measured by
-            # benchmarks/guess_calibration.py; docs/SOLVER.md); the other
-            # five (both cruise, hard pass, both speed up or slow down) run only for the
-            # states where neither of those converged.
-            first = jnp.asarray([(5, -5), (-5, 5)], dtype=dtype)
-            rest = jnp.asarray([(0, 0), (10, -5), (-5, 10), (5, 5), (-5, -5)], dtype=dtype)
+            # SPEC.md's seven constant-acceleration guesses, in two tiers. The first: each
+            # player going first, gently and hard ((5, -5), (-5, 5), (10, -5), (-5, 10));
+            # the other three (both cruise, both speed up, both slow down) run only for
+            # the states where none of those converged. The gentle and the hard pass of
+            # the same order often land in different equilibria, and either can be the
+            # lower: with the gentle pair alone as the first tier, `solve` kept a higher
+            # equilibrium than the paper authors' own search on states of their released
+            # variants (shared penalty, theta (1, 5) and (5, 1)) where the hard pass finds
+            # it (docs/SOLVER.md, "The search"; measured on the robustness catalogue and
+            # those files).
+            first = jnp.asarray([(5, -5), (-5, 5), (10, -5), (-5, 10)], dtype=dtype)
+            rest = jnp.asarray([(0, 0), (5, 5), (-5, -5)], dtype=dtype)
             return first, rest
         # One tier: everyone cruises, one player brakes while the others speed up, one
         # player speeds up while the others brake, for each player. With three or more
