@@ -29,8 +29,9 @@ def main() -> None:
     p.add_argument("--out", type=Path, default=Path("benchmarks/results/guess_calibration.json"))
     args = p.parse_args()
     game = nash_jax.intersection()
-    seven = np.concatenate([np.asarray(t) for t in game.guess_controls()])
-    first = len(game.guess_controls()[0])  # the first tier: the first rows of `seven`
+    tiers = game.guess_controls()
+    seven = np.concatenate([np.asarray(t) for t in tiers])
+    first = len(tiers[0])  # the first tier: the first rows of `seven`
     x0 = nash_jax.latin_hypercube(game, args.n, seed=args.seed)
     eq = nash_jax.solve(game, x0, guesses=seven)
     totals = np.asarray(eq.guess_values).sum(-1)

@@ -107,7 +107,8 @@ def test_a_neighbours_solution_is_a_start_that_reaches_its_kind_of_equilibrium(g
     assert _found_by(totals, cold_shifted).all()
     # same kind: the guess that won at the neighbour also reaches the cold search's
     # choice at the shifted state (guesses of one kind, e.g. a gentle and a hard pass of
-    # the same order, often land in the same equilibrium, and either may be `guess`)
+    # the same order, often land in the same equilibrium, and the first of those that
+    # reach the winner at one state need not be the first at the other)
     n = np.arange(len(X0))
     won = np.where(cold_shifted.guess_converged[n, cold.guess],
                    cold_shifted.guess_values[n, cold.guess].sum(-1), np.nan)  # fmt: skip

@@ -462,6 +462,7 @@ def _run_newton(game, options, active, mesh, x0, t0, y, slots, progress, states,
     devices = 1 if mesh is None else mesh.size
     per_device = slots // devices
     finished = 0
+    program = options.program_options()  # what the rounds are compiled on
     while pending or running:
         while pending and len(running) < slots:
             s = states[pending[-1]]
@@ -478,8 +479,7 @@ def _run_newton(game, options, active, mesh, x0, t0, y, slots, progress, states,
         lanes[slot] = ids
         live = np.bincount(k % devices, minlength=devices).astype(np.int32)
         y_new, converged, stopped, steps, residual = _newton_round(
-            game, options.program_options(), active, mesh,
-            _place(mesh, x0[lanes]), _place(mesh, t0[lanes]),
+            game, program, active, mesh, _place(mesh, x0[lanes]), _place(mesh, t0[lanes]),
             jax.tree.map(lambda a: _place(mesh, a[lanes]), y),
             _place(mesh, options.max_iterations - iterations[lanes]), _place(mesh, live),
             sparsity,
@@ -720,11 +720,9 @@ def solve(
             level, opts, active, mesh, *args, y0, slots, progress, rows, sparsity
         )
         # the evaluation takes no backtracking: one program for the starts with and without
-        same = dataclasses.replace(opts, backtracking=options.backtracking)
+        same = dataclasses.replace(opts, backtracking=options.backtracking).program_options()
         y, v, r = _map_batches(
-            lambda a, b, c, v: _evaluate(
-                level, same.program_options(), active, mesh, a, b, c, v, sparsity
-            ),
+            lambda a, b, c, v: _evaluate(level, same, active, mesh, a, b, c, v, sparsity),
             slots, mesh, *args, y, valid=True,
         )  # fmt: skip
         # converged: the residual at the final unknowns is below tol (whether or not
@@ -779,10 +777,9 @@ def solve(
             break
         lanes = (todo[:, None] * S + cols[None, :]).reshape(-1)
         rows, c = np.divmod(lanes, S)
+        program = options.program_options()
         y0 = _map_batches(
-            lambda a, b, c: _initial_unknowns(
-                levels[0], options.program_options(), active, mesh, a, b, c
-            ),
+            lambda a, b, c: _initial_unknowns(levels[0], program, active, mesh, a, b, c),
             slots, mesh, x0[rows], t0[rows], guesses[c],
         )  # fmt: skip
         run(levels[0], lanes, y0)
@@ -849,8 +846,9 @@ def solve(
         """The winners of the states `rows` on `opts`' grid, at the returned grid's points
         (every `opts.steps_per_segment // options.steps_per_segment`-th RK4 step)."""
         y_best = _take(starts.y, rows * S + best[rows])
+        program = opts.program_options()
         out = _map_batches(
-            lambda a, b, c: _dense(game, opts.program_options(), active, mesh, a, b, c),
+            lambda a, b, c: _dense(game, program, active, mesh, a, b, c),
             _round_up(min(slots, _bucket(rows.size, batch_size)), mesh), mesh,
             x0[rows], t0[rows], y_best,
         )  # fmt: skip
@@ -964,10 +962,16 @@ class _Starts:
         totals = self.totals()
         low = totals.min(axis=1, keepdims=True)
         with np.errstate(invalid="ignore"):  # inf - inf where none converged: all tie
-            tie = totals <= low + DISTINCT_RTOL * np.maximum(np.abs(low), 1.0)
+            tie = totals <= low + _same_sum_tolerance(low)
         best = np.argmax(tie, axis=1)  # the first tie
         return best, totals[np.arange(self.N), best]
 
+
+
+def _same_sum_tolerance(total: np.ndarray) -> np.ndarray:
+    """How far above `total` a sum `V_1 + ... + V_P` may be and still be the same
+    equilibrium: `DISTINCT_RTOL` relative to `max(|total|, 1)`."""
+    return DISTINCT_RTOL * np.maximum(np.abs(total), 1.0)
 
 
 def search_diagnostics(guess_converged, guess_values, converged, searched=None):
@@ -982,9 +986,8 @@ def search_diagnostics(guess_converged, guess_values, converged, searched=None):
     converged = np.asarray(converged, dtype=bool)
     totals = np.sort(np.where(ok, np.asarray(guess_values).sum(-1), np.inf), axis=1)
     finite = np.isfinite(totals)
-    scale = np.maximum(np.abs(totals[:, :-1]), 1.0)
     with np.errstate(invalid="ignore"):  # inf - inf past the converged ones
-        gaps = (np.diff(totals, axis=1) > DISTINCT_RTOL * scale) & finite[:, 1:]
+        gaps = (np.diff(totals, axis=1) > _same_sum_tolerance(totals[:, :-1])) & finite[:, 1:]
     distinct = np.where(finite[:, 0] & converged, 1 + gaps.sum(axis=1), 0)
     return distinct, converged & (ok[:, :searched].sum(axis=1) >= 2)
 
