@@ -3,6 +3,7 @@ against SPEC.md's hand rules and the numpy/scipy oracle `nash_jax._reference._in
 
 from __future__ import annotations
 
+import diffrax
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -292,6 +293,35 @@ def test_segment_jacobian_by_variational_equation_is_the_flows_jacobian(
     scale = np.max(np.abs(ref_jac), axis=(1, 2), keepdims=True)
     np.testing.assert_allclose(jac / scale, ref_jac / scale, rtol=0, atol=1e-13)
     assert np.max(np.abs(ref_jac - np.eye(z.shape[1]))) > 1e-2  # a non-trivial Jacobian
+
+
+def test_traced_step_counts_give_the_static_counts_flows(game, key) -> None:
+    """A traced RK4 step count (one compiled program for every grid, as `solve`'s Newton
+    rounds and evaluation use) gives the same flows and Jacobians, bit for bit, as the
+    count compiled in; saving every step needs a static count."""
+    from nash_jax._solver._integrate import integrate_fixed, segment_flow, segment_flow_and_jacobian
+
+    act = nash_jax.active_components(game)
+    pattern = nash_jax.jacobian_sparsity(game, act)
+    z = np.asarray(_random_bvp_states(key, 4))[:, np.asarray(act)]
+    z[:2, [0, 2]] = np.array([[30.0, 31.0], [34.0, 36.5]])  # into the box
+
+    @jax.jit
+    def traced(w, steps):
+        return jax.vmap(lambda v: (segment_flow(game, v, 0.3, steps, act),
+                                   segment_flow_and_jacobian(game, v, 0.3, steps, act, pattern)))(w)
+
+    for steps in (6, 10):
+        static = jax.jit(jax.vmap(lambda v: (segment_flow(game, v, 0.3, steps, act),
+                                             segment_flow_and_jacobian(game, v, 0.3, steps, act, pattern))))
+        for a, b in zip(jax.tree.leaves(static(jnp.asarray(z))),
+                        jax.tree.leaves(traced(jnp.asarray(z), jnp.asarray(steps, jnp.int32)))):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    with pytest.raises(ValueError, match="save_steps"):
+        jax.jit(lambda s: integrate_fixed(
+            diffrax.ODETerm(lambda t, y, a: -y), nash_jax.RK4(), jnp.ones(2), 0.0, 1.0, s,
+            save_steps=True,
+        ))(jnp.asarray(4))
 
 
 def test_jacobian_sparsity_is_spec_hand_rules_and_colours_apart(game) -> None:

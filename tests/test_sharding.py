@@ -41,8 +41,8 @@ from nash_jax._solver._devices import device_mesh
 
 devices = []
 real = _solve._newton_round
-def spy(*args):
-    out = real(*args)
+def spy(*args, **kwargs):
+    out = real(*args, **kwargs)
     devices.append(len(jax.tree.leaves(out)[0].sharding.device_set))
     return out
 _solve._newton_round = spy

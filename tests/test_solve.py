@@ -568,7 +568,7 @@ def test_rounds_run_only_the_live_lanes_and_lose_no_lane(monkeypatch, slots) -> 
     need = rng.integers(1, 60, size=total)  # some lanes never converge
     lives, done = [], set()
 
-    def round_stand_in(game, options, active, mesh, x0, t0, y, budget, live, sparsity=None):
+    def round_stand_in(game, options, active, mesh, x0, t0, y, budget, live, sparsity=None, steps=None):
         assert x0.shape[0] == slots and np.asarray(live).shape == (1,)
         n = int(np.asarray(live)[0])
         lives.append(n)
@@ -624,7 +624,7 @@ def test_stalled_lanes_stop_once_another_guess_of_their_state_converged(monkeypa
     total = states.size
     entered, rounds = {}, []
 
-    def round_stand_in(game, options, active, mesh, x0, t0, y, budget, live, sparsity=None):
+    def round_stand_in(game, options, active, mesh, x0, t0, y, budget, live, sparsity=None, steps=None):
         n = int(np.asarray(live)[0])
         lane = np.asarray(x0)[:, 0].astype(int)
         so_far = max_it - np.asarray(budget)
@@ -867,12 +867,21 @@ def test_new_parameters_and_states_reuse_the_compiled_programs() -> None:
     eq = nash_jax.solve(nash_jax.intersection(), x0 - 0.5, options=host)
     assert [eqx.debug.get_num_traces(p) for p in pieces] == before
     assert eq.converged.all()
+    # nor, but for the dense pass, other grids: the guesses, the Newton rounds and the
+    # evaluation take the step counts as arguments
+    grid = nash_jax.SolverOptions(steps_per_segment=12, search_steps_per_segment=4,
+                                  discretisation_rtol=None)  # fmt: skip
+    eq = nash_jax.solve(nash_jax.intersection(), x0, options=grid)
+    assert [eqx.debug.get_num_traces(p) for p in pieces[:3]] == before[:3]
+    assert eqx.debug.get_num_traces(_solve._dense) == before[3] + 1
+    assert eq.converged.all() and (eq.ts.shape[1] - 1) == 30 * 12
 
 
 def test_program_options_keep_exactly_what_the_programs_read() -> None:
     """`SolverOptions.program_options` resets every host-only field (`HOST_ONLY`) to its
     default and keeps every other one: options differing only in host fields map to one
     key, a numerical field (tolerance, grid, step control) to another."""
+    from nash_jax._solver import _solve
     from nash_jax._solver._solve import HOST_ONLY
 
     default = nash_jax.SolverOptions()
@@ -888,3 +897,6 @@ def test_program_options_keep_exactly_what_the_programs_read() -> None:
                          ("round_iterations", 4), ("max_step", 10.0), ("backtracking", (1.0,))):  # fmt: skip
         other = nash_jax.SolverOptions(**{field: value})
         assert other.program_options() == other != default, field
+        # the programs that take the grids' step counts as arguments are keyed without them
+        stepless = other.program_options(traced_steps=True)
+        assert (stepless == default) == (field in _solve.TRACED_STEPS), field

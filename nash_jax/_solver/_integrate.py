@@ -8,7 +8,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float, PyTree
+from jaxtyping import Array, Float, Int, PyTree
 
 from .._game import AbstractGame
 from .._pmp import equilibrium_controls, pmp_vector_field
@@ -66,7 +66,7 @@ def integrate_fixed(
     y0: PyTree,
     t0: Float[Array, ""],
     t1: Float[Array, ""],
-    steps: int,
+    steps: int | Int[Array, ""],
     args: PyTree = None,
     save_steps: bool = False,
 ) -> PyTree:
@@ -74,7 +74,9 @@ def integrate_fixed(
 
     The fixed-step special case of `diffrax.diffeqsolve(..., ConstantStepSize())`
     without its adaptive loop, so forward-mode differentiation needs no special adjoint
-    and costs a third less.
+    and costs a third less. `steps` may be a traced integer (then a `lax.fori_loop` with
+    that trip count: the same steps, one compiled program for every count; forward-mode
+    differentiation only, and not with `save_steps`, whose output shape it sets).
 
     **Returns:** the solution at `t1` or, with `save_steps`, at all `steps + 1` times
     (leading axis).
@@ -88,6 +90,11 @@ def integrate_fixed(
         y1, _, _, state, _ = solver.step(term, ta, ta + dt, y, args, state, False)
         return (y1, state), (y1 if save_steps else None)
 
+    if not isinstance(steps, (int, np.integer)):
+        if save_steps:
+            raise ValueError("integrate_fixed: `save_steps` needs a static (Python int) `steps`")
+        y_end, _ = jax.lax.fori_loop(0, steps, lambda i, c: body(c, i)[0], (y0, state))
+        return y_end
     (y_end, _), ys = jax.lax.scan(body, (y0, state), jnp.arange(steps))
     if not save_steps:
         return y_end
@@ -146,7 +153,7 @@ def segment_flow(
     game: AbstractGame,
     z0: Float[Array, " bvp"],
     duration: Float[Array, ""],
-    steps: int,
+    steps: int | Int[Array, ""],
     active: tuple[int, ...] | None = None,
 ) -> Float[Array, " bvp"]:
     """`z(t + duration)` from `z(t) = z0` with `steps` RK4 steps.
@@ -232,7 +239,7 @@ def segment_flow_and_jacobian(
     game: AbstractGame,
     z0: Float[Array, " bvp"],
     duration: Float[Array, ""],
-    steps: int,
+    steps: int | Int[Array, ""],
     active: tuple[int, ...] | None = None,
     sparsity: tuple[tuple[int, ...], ...] | None = None,
 ) -> tuple[Float[Array, " bvp"], Float[Array, "bvp bvp"]]:
@@ -255,7 +262,7 @@ def segment_trajectory(
     game: AbstractGame,
     z0: Float[Array, " bvp"],
     duration: Float[Array, ""],
-    steps: int,
+    steps: int | Int[Array, ""],
     save_steps: bool = True,
     active: tuple[int, ...] | None = None,
 ) -> tuple[Float[Array, "saved bvp"], Float[Array, " players"]]:

@@ -4,7 +4,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float, Scalar
+from jaxtyping import Array, Float, Int, Scalar
 
 from .._game import AbstractGame
 from .._pmp import equilibrium_controls, terminal_costates
@@ -49,6 +49,12 @@ class MultipleShooting(eqx.Module):
     (`nash_jax.jacobian_sparsity` of the `active` components) lets the variational one
     take the field's Jacobian with one tangent per group of columns that share no row;
     `None`: one per column.
+
+    `traced_steps`, if given (an integer array, inside a compiled program), replaces
+    `steps_per_segment` in the flows and the trajectory's end points (not in the saved
+    steps of `trajectory(save_steps=True)` / `dense_output`, whose shapes it sets): one
+    compiled program then serves the Newton search's coarser grid and the returned one
+    (`solve`'s Newton rounds and evaluation), instead of one per step count.
     """
 
     game: AbstractGame
@@ -57,6 +63,7 @@ class MultipleShooting(eqx.Module):
     active: tuple[int, ...] | None = eqx.field(static=True, default=None)
     jacobian: str = eqx.field(static=True, default="forward")
     sparsity: tuple[tuple[int, ...], ...] | None = eqx.field(static=True, default=None)
+    traced_steps: Int[Array, ""] | None = None
 
     def __check_init__(self):
         if self.jacobian not in ("forward", "variational"):
@@ -86,13 +93,19 @@ class MultipleShooting(eqx.Module):
     def node_states(self, y: ShootingUnknowns, x0) -> Float[Array, "segments a"]:
         return jnp.concatenate([jnp.concatenate([x0, y.costates0])[None], y.nodes])
 
+    def _steps(self, save_steps: bool = False):
+        """RK4 steps per segment: `traced_steps` where given, except for saved steps."""
+        if self.traced_steps is None or save_steps:
+            return self.steps_per_segment
+        return self.traced_steps
+
     def _flow(self, w, h):
-        return segment_flow(self.game, w, h, self.steps_per_segment, self.active)
+        return segment_flow(self.game, w, h, self._steps(), self.active)
 
     def _flow_and_jacobian(self, w, h):
         if self.jacobian == "variational":
             return segment_flow_and_jacobian(
-                self.game, w, h, self.steps_per_segment, self.active, self.sparsity
+                self.game, w, h, self._steps(), self.active, self.sparsity
             )
         jac, end = jax.jacfwd(lambda v: (self._flow(v, h),) * 2, has_aux=True)(w)
         return end, jac
@@ -185,7 +198,7 @@ class MultipleShooting(eqx.Module):
         h = self.segment_duration(t0)
         zs, costs = jax.vmap(
             lambda z: segment_trajectory(
-                self.game, z, h, self.steps_per_segment, save_steps, self.active
+                self.game, z, h, self._steps(save_steps), save_steps, self.active
             )
         )(zs0)
         defects = zs[:-1, -1] - zs0[1:]

@@ -209,20 +209,31 @@ class SolverOptions(eqx.Module):
 
     def shooting(
         self, game: AbstractGame, active=None, jacobian: str = "forward", search=False,
-        sparsity=None,
+        sparsity=None, steps=None,
     ) -> MultipleShooting:
         """The shooting system of the returned solutions, or with `search=True` the
-        (coarser) one of the Newton search."""
-        steps = self.search_steps if search else self.steps_per_segment
-        return MultipleShooting(game, self.num_segments, steps, active, jacobian, sparsity)
+        (coarser) one of the Newton search. `steps`: traced RK4 step counts
+        `(search, returned)` (`grid_steps`) in place of these options' own."""
+        static = self.search_steps if search else self.steps_per_segment
+        traced = None if steps is None else steps[0 if search else 1]
+        return MultipleShooting(game, self.num_segments, static, active, jacobian, sparsity, traced)
 
-    def program_options(self) -> "SolverOptions":
+    def grid_steps(self) -> np.ndarray:
+        """`(search_steps, steps_per_segment)` as an int32 array: the step counts that
+        `_newton_round` and `_evaluate` take as an argument, not from their options."""
+        return np.asarray([self.search_steps, self.steps_per_segment], np.int32)
+
+    def program_options(self, traced_steps: bool = False) -> "SolverOptions":
         """These options with every field that only the host-side search reads (`HOST_ONLY`:
         iteration budgets, stall rule, tiers, warm starts, neighbours, refinement
         schedule) at its default: what the compiled programs are keyed on, so that
         searches that differ only in how they schedule their starts share programs
-        instead of compiling their own."""
-        defaults = {f.name: f.default for f in dataclasses.fields(self) if f.name in HOST_ONLY}
+        instead of compiling their own. With `traced_steps`, the grids' step counts
+        (`TRACED_STEPS`) too: for the programs that take them as an argument
+        (`grid_steps`), so that the coarse search, the returned grid and a finer one
+        share one program."""
+        names = HOST_ONLY + (TRACED_STEPS if traced_steps else ())
+        defaults = {f.name: f.default for f in dataclasses.fields(self) if f.name in names}
         return dataclasses.replace(self, **defaults)
 
     def newton(self) -> ShootingNewton:
@@ -239,6 +250,11 @@ HOST_ONLY = (
 )
 """The `SolverOptions` fields no compiled program reads (`SolverOptions.program_options`):
 the budget of a lane reaches the Newton rounds as an array."""
+
+TRACED_STEPS = ("steps_per_segment", "search_steps_per_segment")
+"""The `SolverOptions` fields that `_newton_round` and `_evaluate` take as a traced argument
+(`SolverOptions.grid_steps`) instead of compiling them in (and `_initial_unknowns` does not
+read): `program_options(traced_steps=True)` keys those three programs without them."""
 
 MIN_SLOTS = 16
 """Smallest lane batch `solve` compiles for."""
@@ -299,7 +315,8 @@ def _chunk(block: int) -> int:
 @eqx.filter_jit
 @eqx.debug.assert_max_traces(max_traces=None)  # counts traces: see tests
 def _newton_round(
-    game, options: SolverOptions, active, mesh, x0, t0, y, budget, live, sparsity=None
+    game, options: SolverOptions, active, mesh, x0, t0, y, budget, live, sparsity=None,
+    steps=None,
 ):
     """Up to `options.round_iterations` Newton iterations on the first `live` lanes of
     every device's block of lanes, or the lane's remaining `budget` where that is fewer
@@ -312,37 +329,48 @@ def _newton_round(
     and not `vmap`'s lockstep, where every lane waits for the slowest of its batch. Lanes
     past `live` are returned unchanged, not stopped, with zero steps (the caller ignores
     them).
-    `live` has one entry per device (`(1,)` without a mesh).
+    `live` has one entry per device (`(1,)` without a mesh); `steps`, if given, one row
+    `SolverOptions.grid_steps()` per device, the grids' step counts (traced: one program
+    for every grid), else `options`' own.
 
     Returns per lane: the unknowns, converged, stopped (converged or diverged), Newton
     steps taken, and the residual at the start of the last of them."""
-    # on the active system the variational segment Jacobians are the faster ones
-    shooting = options.shooting(game, active, "variational", search=True, sparsity=sparsity)
-
-    def block(x0, t0, y, budget, live):
+    def block(x0, t0, y, budget, live, steps):
+        # on the active system the variational segment Jacobians are the faster ones
+        shooting = options.shooting(
+            game, active, "variational", search=True, sparsity=sparsity,
+            steps=None if steps is None else steps[0],
+        )  # fmt: skip
         return newton_block(
             shooting, options.newton(), x0, t0, y, budget, live[0],
             options.round_iterations, _chunk(x0.shape[0]),
         )  # fmt: skip
 
-    return map_device_blocks(mesh, block, x0, t0, y, budget, live)
+    if steps is None:
+        return map_device_blocks(mesh, lambda *a: block(*a, None), x0, t0, y, budget, live)
+    return map_device_blocks(mesh, block, x0, t0, y, budget, live, steps)
 
 
 @eqx.filter_jit
 @eqx.debug.assert_max_traces(max_traces=None)  # counts traces: see tests
-def _evaluate(game, options: SolverOptions, active, mesh, x0, t0, y, valid, sparsity=None):
+def _evaluate(
+    game, options: SolverOptions, active, mesh, x0, t0, y, valid, sparsity=None, steps=None
+):
     """Every lane's final unknowns of the Newton search, refined where the search
     converged (`options.refine_iterations` plain Newton steps on the returned
     discretisation: from a root of the coarser search system Newton converges
     quadratically; on the same system they polish the root to roundoff), the others kept
     as they are (the refinement runs only on the converged lanes, packed: `map_packed`);
-    and their values and residuals on the returned discretisation."""
-    shooting = options.shooting(game, active)
-    search = options.shooting(game, active, search=True)
-    # on the active system the variational segment Jacobians are the faster ones
-    newton = options.shooting(game, active, "variational", sparsity=sparsity)
+    and their values and residuals on the returned discretisation. `steps`: as
+    `_newton_round`'s."""
 
-    def block(x0, t0, y, valid):
+    def block(x0, t0, y, valid, steps):
+        steps = None if steps is None else steps[0]
+        shooting = options.shooting(game, active, steps=steps)
+        search = options.shooting(game, active, search=True, steps=steps)
+        # on the active system the variational segment Jacobians are the faster ones
+        newton = options.shooting(game, active, "variational", sparsity=sparsity, steps=steps)
+
         def residual_and_values(shooting, x0, t0, y):
             return jax.vmap(lambda x, t, y: shooting.trajectory(y, x, t, False)[1:])(x0, t0, y)
 
@@ -359,7 +387,9 @@ def _evaluate(game, options: SolverOptions, active, mesh, x0, t0, y, valid, spar
         values, residual = residual_and_values(shooting, x0, t0, y)
         return y, values, residual
 
-    return map_device_blocks(mesh, block, x0, t0, y, valid)
+    if steps is None:
+        return map_device_blocks(mesh, lambda *a: block(*a, None), x0, t0, y, valid)
+    return map_device_blocks(mesh, block, x0, t0, y, valid, steps)
 
 
 @eqx.filter_jit
@@ -462,7 +492,8 @@ def _run_newton(game, options, active, mesh, x0, t0, y, slots, progress, states,
     devices = 1 if mesh is None else mesh.size
     per_device = slots // devices
     finished = 0
-    program = options.program_options()  # what the rounds are compiled on
+    program = options.program_options(traced_steps=True)  # what the rounds are compiled on
+    grid = _place(mesh, np.tile(options.grid_steps(), (devices, 1)))
     while pending or running:
         while pending and len(running) < slots:
             s = states[pending[-1]]
@@ -482,7 +513,7 @@ def _run_newton(game, options, active, mesh, x0, t0, y, slots, progress, states,
             game, program, active, mesh, _place(mesh, x0[lanes]), _place(mesh, t0[lanes]),
             jax.tree.map(lambda a: _place(mesh, a[lanes]), y),
             _place(mesh, options.max_iterations - iterations[lanes]), _place(mesh, live),
-            sparsity,
+            sparsity, steps=grid,
         )
         y_new, converged, stopped, steps, residual = jax.tree.map(
             np.asarray, (y_new, converged, stopped, steps, residual)
@@ -720,9 +751,13 @@ def solve(
             level, opts, active, mesh, *args, y0, slots, progress, rows, sparsity
         )
         # the evaluation takes no backtracking: one program for the starts with and without
-        same = dataclasses.replace(opts, backtracking=options.backtracking).program_options()
+        same = dataclasses.replace(opts, backtracking=options.backtracking)
+        steps = _place(mesh, np.tile(opts.grid_steps(), (1 if mesh is None else mesh.size, 1)))
         y, v, r = _map_batches(
-            lambda a, b, c, v: _evaluate(level, same, active, mesh, a, b, c, v, sparsity),
+            lambda a, b, c, v: _evaluate(
+                level, same.program_options(traced_steps=True), active, mesh, a, b, c, v,
+                sparsity, steps=steps,
+            ),
             slots, mesh, *args, y, valid=True,
         )  # fmt: skip
         # converged: the residual at the final unknowns is below tol (whether or not
@@ -777,7 +812,7 @@ def solve(
             break
         lanes = (todo[:, None] * S + cols[None, :]).reshape(-1)
         rows, c = np.divmod(lanes, S)
-        program = options.program_options()
+        program = options.program_options(traced_steps=True)  # it reads no step count
         y0 = _map_batches(
             lambda a, b, c: _initial_unknowns(levels[0], program, active, mesh, a, b, c),
             slots, mesh, x0[rows], t0[rows], guesses[c],
