@@ -335,7 +335,7 @@ def _newton_round(
 
     Returns per lane: the unknowns, converged, stopped (converged or diverged), Newton
     steps taken, and the residual at the start of the last of them."""
-    def block(x0, t0, y, budget, live, steps):
+    def block(x0, t0, y, budget, live, steps=None):
         # on the active system the variational segment Jacobians are the faster ones
         shooting = options.shooting(
             game, active, "variational", search=True, sparsity=sparsity,
@@ -346,9 +346,8 @@ def _newton_round(
             options.round_iterations, _chunk(x0.shape[0]),
         )  # fmt: skip
 
-    if steps is None:
-        return map_device_blocks(mesh, lambda *a: block(*a, None), x0, t0, y, budget, live)
-    return map_device_blocks(mesh, block, x0, t0, y, budget, live, steps)
+    extra = () if steps is None else (steps,)
+    return map_device_blocks(mesh, block, x0, t0, y, budget, live, *extra)
 
 
 @eqx.filter_jit
@@ -364,7 +363,7 @@ def _evaluate(
     and their values and residuals on the returned discretisation. `steps`: as
     `_newton_round`'s."""
 
-    def block(x0, t0, y, valid, steps):
+    def block(x0, t0, y, valid, steps=None):
         steps = None if steps is None else steps[0]
         shooting = options.shooting(game, active, steps=steps)
         search = options.shooting(game, active, search=True, steps=steps)
@@ -387,9 +386,8 @@ def _evaluate(
         values, residual = residual_and_values(shooting, x0, t0, y)
         return y, values, residual
 
-    if steps is None:
-        return map_device_blocks(mesh, lambda *a: block(*a, None), x0, t0, y, valid)
-    return map_device_blocks(mesh, block, x0, t0, y, valid, steps)
+    extra = () if steps is None else (steps,)
+    return map_device_blocks(mesh, block, x0, t0, y, valid, *extra)
 
 
 @eqx.filter_jit
@@ -447,6 +445,13 @@ def _map_batches(fn, size, mesh, *arrays, valid=False):
     return jax.tree.map(lambda *a: np.concatenate(a), *outs)
 
 
+def _place_grid_steps(mesh: Mesh | None, options: SolverOptions):
+    """`options.grid_steps()` once per device, on the devices: the `steps` argument of
+    `_newton_round` and `_evaluate`."""
+    count = 1 if mesh is None else mesh.size
+    return _place(mesh, np.tile(options.grid_steps(), (count, 1)))
+
+
 def _pad(a, pad):
     a = np.asarray(a)
     return a if pad == 0 else np.concatenate([a, np.repeat(a[-1:], pad, axis=0)])
@@ -493,7 +498,7 @@ def _run_newton(game, options, active, mesh, x0, t0, y, slots, progress, states,
     per_device = slots // devices
     finished = 0
     program = options.program_options(traced_steps=True)  # what the rounds are compiled on
-    grid = _place(mesh, np.tile(options.grid_steps(), (devices, 1)))
+    grid = _place_grid_steps(mesh, options)
     while pending or running:
         while pending and len(running) < slots:
             s = states[pending[-1]]
@@ -752,11 +757,11 @@ def solve(
         )
         # the evaluation takes no backtracking: one program for the starts with and without
         same = dataclasses.replace(opts, backtracking=options.backtracking)
-        steps = _place(mesh, np.tile(opts.grid_steps(), (1 if mesh is None else mesh.size, 1)))
+        program = same.program_options(traced_steps=True)
+        grid = _place_grid_steps(mesh, opts)
         y, v, r = _map_batches(
             lambda a, b, c, v: _evaluate(
-                level, same.program_options(traced_steps=True), active, mesh, a, b, c, v,
-                sparsity, steps=steps,
+                level, program, active, mesh, a, b, c, v, sparsity, steps=grid
             ),
             slots, mesh, *args, y, valid=True,
         )  # fmt: skip
