@@ -84,6 +84,33 @@ def test_block_runs_the_lanes_as_root_find_does(lanes, iterations) -> None:
         assert len(set(np.asarray(steps_b[run]).tolist())) > 3
 
 
+def test_full_step_flag_takes_the_unbacktracked_steps(lanes) -> None:
+    """`full_step=True` (a traced flag, so `solve`'s starts with and without the line
+    search share one program) runs exactly the steps of the solver without backtracking
+    (`backtracking=(1.0,)`), bit for bit; `False` those with it; and the two differ here,
+    where the line search cuts the first steps."""
+    import dataclasses
+
+    shooting, x0, t0, y, budget = lanes
+    live = LANES - 5
+
+    @jax.jit
+    def block(full_step):
+        return newton_block(
+            shooting, OPTIONS.newton(), x0, t0, y, budget, live, 12, CHUNK, full_step
+        )
+
+    def static(solver):
+        return jax.jit(lambda: newton_block(shooting, solver, x0, t0, y, budget, live, 12, CHUNK))()
+
+    plain = static(dataclasses.replace(OPTIONS, backtracking=(1.0,)).newton())
+    backtracked = static(OPTIONS.newton())
+    for flag, want in ((True, plain), (False, backtracked)):
+        for a, b in zip(jax.tree.leaves(block(jnp.asarray(flag))), jax.tree.leaves(want)):
+            np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(np.asarray(plain[0].nodes), np.asarray(backtracked[0].nodes))
+
+
 def test_map_packed_computes_only_the_masked_lanes() -> None:
     calls = []
     mask = jnp.asarray(np.arange(20) % 3 == 0)  # 7 lanes

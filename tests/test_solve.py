@@ -460,6 +460,33 @@ def test_a_failed_guess_is_completed_from_its_nearest_success(eq) -> None:
     assert completions > 0  # the hand-picked states have failed guesses to complete
 
 
+def test_branch_completions_take_full_newton_steps(game, eq, monkeypatch) -> None:
+    """The branch completions (the only starts from another state's root in a cold solve
+    of the default game, with the improvement pass off) run with full Newton steps, the
+    cold guesses with the line search; the same results as the module's solve."""
+    from nash_jax._solver import _solve
+
+    assert OPTIONS.improvement_neighbours == 0
+    calls = []
+    original = _solve._run_newton
+
+    def spy(*args, **kwargs):
+        out = original(*args, **kwargs)
+        full = args[11] if len(args) > 11 else kwargs.get("full_step", False)
+        calls.append((bool(full), len(args[4])))
+        return out
+
+    monkeypatch.setattr(_solve, "_run_newton", spy)
+    again = _numpy(nash_jax.solve(game, STATES, T0, options=OPTIONS, batch_size=BATCH))
+    completions = int(np.sum(eq.guess_status[:, G : G * (1 + OPTIONS.branch_neighbours)]
+                             != nash_jax.GuessStatus.NOT_RUN))  # fmt: skip
+    assert completions > 0
+    assert [n for full, n in calls if full] == [completions]
+    assert calls[0] == (False, len(STATES) * len(_tiers(game.guess_controls())[0]))
+    np.testing.assert_array_equal(again.guess_iterations, eq.guess_iterations)
+    np.testing.assert_array_equal(again.values, eq.values)
+
+
 def test_nearest_states_share_t0_and_exclude_themselves() -> None:
     """`_nearest_states`: the k nearest other states by range-scaled distance among those
     with the same t0; -1 where a t0 group has fewer; repeated states still exclude
@@ -568,7 +595,8 @@ def test_rounds_run_only_the_live_lanes_and_lose_no_lane(monkeypatch, slots) -> 
     need = rng.integers(1, 60, size=total)  # some lanes never converge
     lives, done = [], set()
 
-    def round_stand_in(game, options, active, mesh, x0, t0, y, budget, live, sparsity=None, steps=None):
+    def round_stand_in(game, options, active, mesh, x0, t0, y, budget, live, sparsity=None, steps=None,
+                       full_step=None):
         assert x0.shape[0] == slots and np.asarray(live).shape == (1,)
         n = int(np.asarray(live)[0])
         lives.append(n)
@@ -624,7 +652,8 @@ def test_stalled_lanes_stop_once_another_guess_of_their_state_converged(monkeypa
     total = states.size
     entered, rounds = {}, []
 
-    def round_stand_in(game, options, active, mesh, x0, t0, y, budget, live, sparsity=None, steps=None):
+    def round_stand_in(game, options, active, mesh, x0, t0, y, budget, live, sparsity=None, steps=None,
+                       full_step=None):
         n = int(np.asarray(live)[0])
         lane = np.asarray(x0)[:, 0].astype(int)
         so_far = max_it - np.asarray(budget)

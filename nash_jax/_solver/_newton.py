@@ -178,6 +178,7 @@ def newton_block(
     live: Int[Array, ""],
     iterations: int,
     chunk: int,
+    full_step: Bool[Array, ""] | None = None,
 ) -> tuple[
     ShootingUnknowns,
     Bool[Array, " lanes"],
@@ -200,6 +201,10 @@ def newton_block(
     - `live`: lanes from `live` on are returned unchanged, with zero steps.
     - `iterations`: the most iterations of any lane.
     - `chunk`: lanes per vmapped computation; the block's size must be a multiple.
+    - `full_step`: if true (a traced flag, so one program serves both), every step is the
+      correction at most `max_step` long, without the line search: what `solver` with
+      `backtracking=(1.0,)` takes, for starts whose first step must not be cut (a start
+      from a nearby state's root, with an inconsistent first segment).
 
     **Returns:**
 
@@ -252,11 +257,14 @@ def newton_block(
             return jnp.where(pending & ok, k, index), pending & ~ok
 
         # lanes that pass no longer trial take the shortest, untried
+        searching = running if full_step is None else running & ~full_step
         index, pending = jax.lax.fori_loop(
-            0, last, trial, (jnp.zeros(size, jnp.int32), running)
+            0, last, trial, (jnp.zeros(size, jnp.int32), searching)
         )
         index = jnp.where(pending, last, index)
         length = jnp.take_along_axis(lengths, index[:, None], axis=1)[:, 0]
+        if full_step is not None:  # trial_lengths' scale: the whole correction, limited
+            length = jnp.where(full_step, jnp.minimum(1.0, solver.max_step / step_size), length)
         new_y = jax.tree.map(
             lambda a, b: jnp.where(
                 running.reshape((-1,) + (1,) * (a.ndim - 1)),

@@ -316,7 +316,7 @@ def _chunk(block: int) -> int:
 @eqx.debug.assert_max_traces(max_traces=None)  # counts traces: see tests
 def _newton_round(
     game, options: SolverOptions, active, mesh, x0, t0, y, budget, live, sparsity=None,
-    steps=None,
+    steps=None, full_step=None,
 ):
     """Up to `options.round_iterations` Newton iterations on the first `live` lanes of
     every device's block of lanes, or the lane's remaining `budget` where that is fewer
@@ -331,11 +331,13 @@ def _newton_round(
     them).
     `live` has one entry per device (`(1,)` without a mesh); `steps`, if given, one row
     `SolverOptions.grid_steps()` per device, the grids' step counts (traced: one program
-    for every grid), else `options`' own.
+    for every grid), else `options`' own; `full_step`, if given, one flag per device:
+    where true, full Newton steps without the line search (`newton_block`; traced: one
+    program for the starts with and without it).
 
     Returns per lane: the unknowns, converged, stopped (converged or diverged), Newton
     steps taken, and the residual at the start of the last of them."""
-    def block(x0, t0, y, budget, live, steps=None):
+    def block(x0, t0, y, budget, live, steps=None, full_step=None):
         # on the active system the variational segment Jacobians are the faster ones
         shooting = options.shooting(
             game, active, "variational", search=True, sparsity=sparsity,
@@ -344,10 +346,15 @@ def _newton_round(
         return newton_block(
             shooting, options.newton(), x0, t0, y, budget, live[0],
             options.round_iterations, _chunk(x0.shape[0]),
+            None if full_step is None else full_step[0],
         )  # fmt: skip
 
-    extra = () if steps is None else (steps,)
-    return map_device_blocks(mesh, block, x0, t0, y, budget, live, *extra)
+    if steps is None and full_step is None:
+        return map_device_blocks(mesh, block, x0, t0, y, budget, live)
+    return map_device_blocks(
+        mesh, lambda *a: block(*a[:5], steps=a[5], full_step=a[6]),
+        x0, t0, y, budget, live, steps, full_step,
+    )  # fmt: skip
 
 
 @eqx.filter_jit
@@ -467,7 +474,10 @@ def _put(tree, index, values):
     jax.tree.map(put, tree, values)
 
 
-def _run_newton(game, options, active, mesh, x0, t0, y, slots, progress, states, sparsity=None):
+def _run_newton(
+    game, options, active, mesh, x0, t0, y, slots, progress, states, sparsity=None,
+    full_step=False,
+):
     """Continuous batching: `slots` lanes per compiled round; a lane that converges,
     diverges (non-finite residual), stalls (`SolverOptions.stall_iterations`) or uses up
     `max_iterations` leaves its slot, and pending lanes take it. The lanes of one state
@@ -477,8 +487,10 @@ def _run_newton(game, options, active, mesh, x0, t0, y, slots, progress, states,
     a state with more lanes than slots enters lane by lane, without the rule. The live
     lanes are packed at the front of every device's block, so once fewer lanes are left
     than slots the round runs only their chunks (`_newton_round`): an idle slot costs
-    nothing, where a vmapped program would compute it like a live one. Returns the final
-    unknowns, iteration counts and `GuessStatus` (of the search system) of all lanes."""
+    nothing, where a vmapped program would compute it like a live one. `full_step`: full
+    Newton steps, without the line search, for every lane (`newton_block`). Returns the
+    final unknowns, iteration counts and `GuessStatus` (of the search system) of all
+    lanes."""
     total = x0.shape[0]
     y = jax.tree.map(np.array, y)
     iterations = np.zeros(total, dtype=np.int64)
@@ -499,6 +511,7 @@ def _run_newton(game, options, active, mesh, x0, t0, y, slots, progress, states,
     finished = 0
     program = options.program_options(traced_steps=True)  # what the rounds are compiled on
     grid = _place_grid_steps(mesh, options)
+    full_step = _place(mesh, np.full(devices, full_step))
     while pending or running:
         while pending and len(running) < slots:
             s = states[pending[-1]]
@@ -518,7 +531,7 @@ def _run_newton(game, options, active, mesh, x0, t0, y, slots, progress, states,
             game, program, active, mesh, _place(mesh, x0[lanes]), _place(mesh, t0[lanes]),
             jax.tree.map(lambda a: _place(mesh, a[lanes]), y),
             _place(mesh, options.max_iterations - iterations[lanes]), _place(mesh, live),
-            sparsity, steps=grid,
+            sparsity, steps=grid, full_step=full_step,
         )
         y_new, converged, stopped, steps, residual = jax.tree.map(
             np.asarray, (y_new, converged, stopped, steps, residual)
@@ -745,19 +758,16 @@ def solve(
     starts = _Starts(N, S, game.n_players)
 
     fine = dataclasses.replace(options, search_steps_per_segment=None)
-    unbacktracked = dataclasses.replace(fine, backtracking=(1.0,))
-    plain_search = dataclasses.replace(options, backtracking=(1.0,))
 
-    def newton(level, opts, rows, y0):
-        """Newton from `y0` for the states `rows` of `level`, refined and evaluated on the
-        returned discretisation: unknowns, values, residuals, iterations, `GuessStatus`."""
+    def newton(level, opts, rows, y0, full_step=False):
+        """Newton from `y0` for the states `rows` of `level` (`full_step`: without the
+        line search), refined and evaluated on the returned discretisation: unknowns,
+        values, residuals, iterations, `GuessStatus`."""
         args = (x0[rows], t0[rows])
         y, its, status = _run_newton(
-            level, opts, active, mesh, *args, y0, slots, progress, rows, sparsity
+            level, opts, active, mesh, *args, y0, slots, progress, rows, sparsity, full_step
         )
-        # the evaluation takes no backtracking: one program for the starts with and without
-        same = dataclasses.replace(opts, backtracking=options.backtracking)
-        program = same.program_options(traced_steps=True)
+        program = opts.program_options(traced_steps=True)
         grid = _place_grid_steps(mesh, opts)
         y, v, r = _map_batches(
             lambda a, b, c, v: _evaluate(
@@ -779,11 +789,12 @@ def solve(
         Cold starts search on the coarser search system; a lane that converged there but
         not after the refinement (a penalty too sharp for the search grid) goes on with
         the globalised Newton on the returned system itself. Warm starts (`warm`: close
-        to a root) run on the returned system from the start; `plain` ones without
-        backtracking (the given warm starts: see `solve`)."""
+        to a root) run on the returned system from the start; `plain` ones with full
+        Newton steps, without the line search (starts from another state's root or a
+        prediction: the given warm starts, see `solve`, the branch completions and the
+        improvement starts)."""
         rows = lanes // S
-        opts = (unbacktracked if plain else fine) if warm else (plain_search if plain else options)
-        y, v, r, its, status, ok = newton(level, opts, rows, y0)
+        y, v, r, its, status, ok = newton(level, fine if warm else options, rows, y0, plain)
         again = np.flatnonzero(status == GuessStatus.UNREFINED)
         if again.size and not warm and options.search_steps < options.steps_per_segment:
             out = newton(level, fine, rows[again], _take(y, again))
@@ -842,8 +853,13 @@ def solve(
             starts.source[i, cols] = src[i, j]
             # searched like the cold starts, on the coarser grid then refined: a
             # neighbour's root is a start, not a root of this state's system (measured:
-            # the same results as on the returned grid, at 6/10 of an iteration's cost)
-            run(game, i * S + cols, _take(starts.y, src[i, j] * S + c))
+            # the same results as on the returned grid, at 6/10 of an iteration's cost);
+            # with full Newton steps, like the improvement starts: its first segment is
+            # inconsistent with this state's x0, and a line search cuts the step that
+            # removes that defect and crawls (measured: on the paper's game half the
+            # completions converged, after 22 iterations (median), with the line search,
+            # 92 % after 10 without; docs/SOLVER.md, "The search")
+            run(game, i * S + cols, _take(starts.y, src[i, j] * S + c), plain=True)
     def from_neighbours(count, first, eligible, **how):
         """Passes of starts from the winners of each `eligible()` state's `count` nearest
         states (columns `first + pass * count + j`), a pass after the first only from
