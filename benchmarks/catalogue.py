@@ -4,7 +4,8 @@ best-known reference, and for the linear-quadratic game against its closed form.
 
     python benchmarks/catalogue.py [--n 256] [--large lane_change,two_drones]
         [--n-large 512] [--scipy-n 16] [--extra-guesses 8] [--scipy-processes 2]
-        [--games NAME,...] [--seed 0] [--out benchmarks/results/catalogue.json]
+        [--games NAME,...] [--seed 0] [--scipy-reference OLD.json ...]
+        [--out benchmarks/results/catalogue.json]
 
 Per game (`nash_jax.games.CATALOGUE`, default variant, `--n` Latin-hypercube states of its
 default box (`--n-large` for the games named by `--large`), `SolverOptions()`, the game's default guesses):
@@ -20,9 +21,15 @@ default box (`--n-large` for the games named by `--large`), `SolverOptions()`, t
   over those guesses) and the ratio of `solve`'s states/s to it;
 - `linear_quadratic`: the largest relative error of the values against
   `lq_open_loop_nash` (the exact equilibrium; the control bounds are inactive on its box).
+
+`--scipy-reference OLD.json ...`: earlier runs of this script (same `--n`, `--seed` and
+scipy options) whose per-state scipy sums are compared with instead of running scipy
+again, for the games they hold (scipy does not depend on `solve`; its runs take hours on
+the nonlinear games); their scipy figures are copied, the file named in the record.
 """
 
 import argparse
+import json
 import sys
 import time
 from pathlib import Path
@@ -74,11 +81,7 @@ def _scipy_stats(game, eq, x0, extra, processes, seed):
     start = time.perf_counter()
     ref = solve_bvp_games(game, x0, 0.0, rows, processes=processes)
     wall = time.perf_counter() - start
-    ours = np.asarray(eq.values).sum(axis=1)[: len(x0)]
-    theirs = ref.values.sum(axis=1)
-    both = ref.converged & np.isfinite(ours)
-    excess = (ours - theirs) / np.maximum(np.abs(theirs), 1e-12)
-    good = both & (ours <= theirs + AS_GOOD * np.abs(theirs))
+    theirs = np.where(ref.converged, ref.values.sum(axis=1), np.nan)
     same_guess_seconds = ref.guess_seconds[:, : len(own)].sum(axis=1)
     return {
         "n": int(len(x0)),
@@ -87,15 +90,35 @@ def _scipy_stats(game, eq, x0, extra, processes, seed):
         "processes": processes,
         "wall_s": wall,
         "converged_percent": 100.0 * ref.converged.mean(),
+        "scipy_same_guesses_states_per_s": float(len(x0) / same_guess_seconds.sum()),
+        **_against_scipy(eq, theirs),
+    }
+
+
+def _against_scipy(eq, theirs: np.ndarray) -> dict:
+    """`solve`'s sums against scipy's per state (`theirs`, NaN where scipy did not
+    converge), and both per state (`None`: not converged) for later comparisons."""
+    ours = np.asarray(eq.values).sum(axis=1)[: len(theirs)]
+    both = np.isfinite(theirs) & np.isfinite(ours)
+    excess = (ours - theirs) / np.maximum(np.abs(theirs), 1e-12)
+    good = both & (ours <= theirs + AS_GOOD * np.abs(theirs))
+    return {
         "as_good_percent_of_scipy_converged": 100.0 * good.sum() / max(int(both.sum()), 1),
         "worst_excess_percent": 100.0 * float(np.max(excess[both])) if both.any() else None,
         "lower_than_scipy": int(np.sum(both & (ours < theirs - AS_GOOD * np.abs(theirs)))),
         "misses": [int(k) for k in np.flatnonzero(both & ~good)],
-        "scipy_same_guesses_states_per_s": float(len(x0) / same_guess_seconds.sum()),
-        # per state, for comparisons with later runs of `solve` (None: not converged)
-        "scipy_totals": [float(t) if c else None for t, c in zip(theirs, ref.converged)],
+        "scipy_totals": [float(t) if np.isfinite(t) else None for t in theirs],
         "solve_totals": [float(t) if np.isfinite(t) else None for t in ours],
     }
+
+
+def _stored_scipy(eq, stored: dict, path: Path) -> dict:
+    """The scipy figures of an earlier run (`stored`: its game's `scipy` record, with
+    per-state sums), `solve`'s sums compared with them afresh."""
+    keep = ("n", "guesses", "guesses_of_the_game", "processes", "wall_s", "converged_percent",
+            "scipy_same_guesses_states_per_s")  # fmt: skip
+    theirs = np.array([np.nan if t is None else t for t in stored["scipy_totals"]], dtype=float)
+    return {**{k: stored[k] for k in keep}, **_against_scipy(eq, theirs), "scipy_reference": str(path)}
 
 
 def main() -> None:
@@ -108,8 +131,16 @@ def main() -> None:
     ap.add_argument("--scipy-processes", type=int, default=1)
     ap.add_argument("--games", default=",".join(games.CATALOGUE))
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--scipy-reference", type=Path, nargs="+", default=(),
+                    help="earlier runs' JSON (same --n, --seed and scipy options) whose per-state "
+                         "scipy sums to compare with instead of running scipy again")  # fmt: skip
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results/catalogue.json"))
     args = ap.parse_args()
+    stored = {}  # game -> (its scipy record with per-state sums, the file)
+    for path in args.scipy_reference:
+        for name, row in json.loads(path.read_text())["games"].items():
+            if "scipy_totals" in row.get("scipy", {}):
+                stored[name] = (row["scipy"], path)
     record = {**_results.provenance("catalogue.py"), "machine": _results.machine(), "games": {}}
     for name in args.games.split(","):
         game = games.catalogue_game(name)
@@ -121,8 +152,15 @@ def main() -> None:
             exact = np.stack([games.lq_open_loop_nash(game, x).values for x in x0])
             rel = np.abs(np.asarray(eq.values) - exact) / np.maximum(np.abs(exact), 1e-12)
             row["closed_form_max_relative_error"] = float(np.max(rel))
-        if args.scipy_n:
+        sc = None
+        if name in stored:
+            if stored[name][0]["n"] != min(args.scipy_n, n):
+                ap.error(f"--scipy-reference {stored[name][1]}: {name} has scipy on "
+                         f"{stored[name][0]['n']} states, --scipy-n gives {min(args.scipy_n, n)}")  # fmt: skip
+            sc = _stored_scipy(eq, *stored[name])
+        elif args.scipy_n:
             sc = _scipy_stats(game, eq, x0[: args.scipy_n], args.extra_guesses, args.scipy_processes, args.seed)
+        if sc is not None:
             sc["solve_over_scipy_states_per_s"] = stats["states_per_s"] / sc["scipy_same_guesses_states_per_s"]
             row["scipy"] = sc
         record["games"][name] = row
