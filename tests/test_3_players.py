@@ -52,3 +52,31 @@ def test_active_components_drop_cross_costates() -> None:
     speed move the trajectory: 6 + 3 x 2 of the 6 + 3 x 6 entries."""
     active = nash_jax.active_components(nash_jax.intersection(n_players=3))
     assert active == (0, 1, 2, 3, 4, 5, 6, 7, 14, 15, 22, 23)
+
+
+def test_guesses_cover_every_passing_order_and_each_player_alone() -> None:
+    """`1 + 4P + P(P - 1)` distinct guesses in one tier, inside the control box: everyone
+    cruising; each player alone braking / speeding up against the others; and for every
+    ordered pair of players one guess where the first speeds up hard and the second brakes."""
+    game = nash_jax.intersection(n_players=3)
+    (rows,) = game.guess_controls()
+    rows = np.asarray(rows)
+    assert rows.shape == (1 + 4 * 3 + 3 * 2, 3) and len({tuple(r) for r in rows}) == len(rows)
+    assert np.all((rows >= np.asarray(game.control_lower)) & (rows <= np.asarray(game.control_upper)))
+    orders = {(int(np.argmax(r)), int(np.argmin(r))) for r in rows if sorted(r) == [-5.0, 5.0, 10.0]}
+    assert orders == {(i, j) for i in range(3) for j in range(3) if i != j}
+
+
+def test_a_state_whose_lowest_equilibrium_needs_a_passing_order_guess() -> None:
+    """State 12 of `latin_hypercube(game, 16, seed=0)` (docs/BENCHMARKS.md, "The 3-player
+    intersection's guesses"): the seven guesses of before (the first seven rows) converge
+    only to equilibria above 5500; the default guesses reach scipy's lowest from many
+    guesses, `V_1 + V_2 + V_3 = 2973.09`, to 0.1 %."""
+    game = nash_jax.intersection(n_players=3)
+    x0 = np.asarray(nash_jax.latin_hypercube(game, 16, seed=0))[12:13]
+    seven = np.asarray(game.guess_controls()[0])[:7]
+    before = nash_jax.solve(game, x0, guesses=[seven])
+    now = nash_jax.solve(game, x0)
+    assert before.converged.all() and now.converged.all()
+    assert float(np.sum(before.values)) > 5500.0
+    assert abs(float(np.sum(now.values)) - 2973.0926) <= 1e-3 * 2973.0926

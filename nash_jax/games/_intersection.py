@@ -1,5 +1,6 @@
 """The uncontrolled-intersection game of the paper (SPEC.md), for two or more players."""
 
+import itertools
 from typing import ClassVar
 
 import equinox as eqx
@@ -104,21 +105,29 @@ class IntersectionGame(AbstractCollisionGame):
             first = jnp.asarray([(5, -5), (-5, 5), (10, -5), (-5, 10)], dtype=dtype)
             rest = jnp.asarray([(0, 0), (5, 5), (-5, -5)], dtype=dtype)
             return first, rest
-        # One tier: everyone cruises, one player brakes while the others speed up, one
-        # player speeds up while the others brake, for each player. With three or more
-        # players the soft pairwise penalty lets two of them share the box, so a state
-        # has many more equilibria than with two, and the tier-by-tier split of the
-        # two-player game (the second family only where none of the first converged)
-        # missed the lowest one on many states of the box where one tier finds most of
-        # them (docs/BENCHMARKS.md, "The catalogue"); `solve`'s improvement pass
-        # (`SolverOptions.improvement_neighbours`, off by default) carries the lower
-        # branches found next door to the others.
+        # One tier: everyone cruises; for each player, it brakes while the others speed
+        # up, it speeds up while the others brake, it brakes while the others cruise, it
+        # speeds up hard while the others cruise; and each passing order of the first
+        # and the last (the first speeding up hard, the last braking, those between
+        # speeding up gently): 1 + 4P + P(P - 1) guesses. With three or more players the
+        # soft pairwise penalty lets two of them share the box, so a state has many more
+        # equilibria than with two (several of each passing order), and the tier-by-tier
+        # split of the two-player game (the second family only where none of the first
+        # converged) missed the lowest one on many states of the box where one tier
+        # finds most of them. The first three families alone (2P + 1 guesses) were as
+        # good as the best of a 4 x 4 x 4 grid of constant controls on 87.5-95.3 % of
+        # 3-player states, all of them on 97.7-100 % (docs/BENCHMARKS.md, "The
+        # catalogue"); `solve`'s improvement pass (`SolverOptions.improvement_neighbours`,
+        # off by default) carries the lower branches found next door to the others.
         P = self.n_players
-        rows = jnp.stack(
-            [jnp.zeros(P)]
-            + [jnp.full(P, 5.0).at[i].set(-5.0) for i in range(P)]
-            + [jnp.full(P, -5.0).at[i].set(5.0) for i in range(P)]
-        )
+        rows = [np.zeros(P)] + [
+            np.where(np.arange(P) == i, own, others)
+            for others, own in ((5.0, -5.0), (-5.0, 5.0), (0.0, -5.0), (0.0, 10.0))
+            for i in range(P)
+        ]
+        speeds = (10.0,) + (5.0,) * (P - 2) + (-5.0,)
+        rows += [np.asarray(order) for order in sorted(set(itertools.permutations(speeds)))]
+        rows = jnp.asarray(np.stack(rows))
         return (jnp.clip(rows, self.control_lower, self.control_upper).astype(dtype),)
 
     def continuation(self):
