@@ -9,11 +9,12 @@ from nash_jax._reference import _intersection as sr
 # Two states that are a cyclic relabelling of each other: players (1, 2, 3) -> (2, 3, 1).
 P1, P2, P3 = (17.0, 21.0), (18.0, 20.0), (16.0, 23.0)
 STATES = np.array([[*P1, *P2, *P3], [*P2, *P3, *P1]])
+BATCH = 4  # lane slots: every solve here (and tests/test_catalogue.py's) shares one compiled set
 
 
 @pytest.fixture(scope="module")
 def eq():
-    return nash_jax.solve(nash_jax.intersection(n_players=3), STATES)
+    return nash_jax.solve(nash_jax.intersection(n_players=3), STATES, batch_size=BATCH)
 
 
 def test_three_player_batch_converges_with_full_shapes(eq) -> None:
@@ -35,7 +36,7 @@ def test_three_player_no_interaction_limit_is_the_lq_solution() -> None:
     """With the box far away (R = 1000) every player solves its own LQ problem: each value
     matches the closed form of `nash_jax._reference._intersection.lq_closed_form` (per player pair)."""
     far = nash_jax.intersection(n_players=3, R=1000.0)
-    eq = nash_jax.solve(far, STATES[:1])
+    eq = nash_jax.solve(far, STATES[:1], batch_size=BATCH)
     assert eq.converged.all()
     params = sr.IntersectionParams(R=1000.0)
     x = STATES[0]
@@ -75,8 +76,8 @@ def test_a_state_whose_lowest_equilibrium_needs_a_passing_order_guess() -> None:
     game = nash_jax.intersection(n_players=3)
     x0 = np.asarray(nash_jax.latin_hypercube(game, 16, seed=0))[12:13]
     seven = np.asarray(game.guess_controls()[0])[:7]
-    before = nash_jax.solve(game, x0, guesses=[seven])
-    now = nash_jax.solve(game, x0)
+    before = nash_jax.solve(game, x0, guesses=[seven], batch_size=BATCH)
+    now = nash_jax.solve(game, x0, batch_size=BATCH)
     assert before.converged.all() and now.converged.all()
     assert float(np.sum(before.values)) > 5500.0
     assert abs(float(np.sum(now.values)) - 2973.0926) <= 1e-3 * 2973.0926
