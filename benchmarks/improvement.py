@@ -6,8 +6,8 @@ costs, on a game with many equilibria per state and on the paper's game.
 Cases: the 3-player intersection on 64 Latin-hypercube states of its box (seeds 0 and 1),
 against the lowest converged `V_1 + V_2 + V_3` of an exhaustive search (constant controls
 in one tier: the game's own guesses, the 6 passing orders `(5, 0, -5)` permuted, the grid
-`{-5, 0, 5, 10}^3`, duplicates removed); the paper's 2-player game on 256 states (seed 0), against the lowest
-of every run here. Per case and `k`: as good (converged and within 0.1 % of the best known,
+`{-5, 0, 5, 10}^3`, duplicates removed); the paper's 2-player game on 256 states (seed 0),
+against the lowest of every run here. Per case and `k`: as good (converged and within 0.1 % of the best known,
 relative to `max(|best|, 1)`, or lower), the worst excess, states improved over `k = 0`,
 lane-iterations per state (Newton iterations of every start, summed), and the wall time
 of a second, identical call (compiled programs) and of the first.

@@ -114,11 +114,12 @@ class IntersectionGame(AbstractCollisionGame):
         # equilibria than with two (several of each passing order), and the tier-by-tier
         # split of the two-player game (the second family only where none of the first
         # converged) missed the lowest one on many states of the box where one tier
-        # finds most of them. The first three families alone (2P + 1 guesses) were as
-        # good as the best of a 4 x 4 x 4 grid of constant controls on 87.5-95.3 % of
-        # 3-player states, all of them on 97.7-100 % (docs/BENCHMARKS.md, "The
-        # catalogue"); `solve`'s improvement pass (`SolverOptions.improvement_neighbours`,
-        # off by default) carries the lower branches found next door to the others.
+        # finds most of them. The first three families alone (2P + 1 guesses) missed the
+        # lowest equilibrium of an exhaustive grid of constant controls on several times
+        # as many 3-player states as all of them (docs/BENCHMARKS.md, "The 3-player
+        # intersection's guesses"); `solve`'s improvement pass
+        # (`SolverOptions.improvement_neighbours`, off by default) carries the lower
+        # branches found next door to the others.
         P = self.n_players
         rows = [np.zeros(P)] + [
             np.where(np.arange(P) == i, own, others)
